@@ -56,6 +56,20 @@ class LoopBlocks:
     def n_c(self):
         return len(self.channels)
 
+    @property
+    def sensor_names(self) -> tuple:
+        """Names of the sensor readings, in the order of T_y's columns."""
+        from ..plant import SENSOR_NAMES
+
+        return SENSOR_NAMES
+
+    @property
+    def force_names(self) -> tuple:
+        """Names of the force channels, in the order of T_u's rows."""
+        from ..plant import FORCE_CHANNELS
+
+        return FORCE_CHANNELS
+
     def controller_bank(self):
         """Block-diagonal discrete (A, B, C, D) of the SISO controllers."""
         parts = [discrete_state_space(c, self.dt) for c in self.controllers]
