@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench clean system-deps
+.PHONY: setup demo test bench clean system-deps demo-deps
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -14,13 +14,18 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# CalculiX (checks the exported .inp) and Chromium (renders the Meshcat page) come from Debian.
-system-deps:
-	@command -v ccx >/dev/null && command -v chromium >/dev/null || { \
-	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq calculix-ccx chromium >/dev/null; \
-	  else sudo apt-get update -qq && sudo apt-get install -y -qq calculix-ccx chromium >/dev/null; fi; }
+# System packages from Debian: Graphviz (the Diagram picture of the report), CalculiX (checks the
+# exported .inp), Chromium (renders the Meshcat page) and a C compiler (the exported controller).
+APT = $(if $(filter 0,$(shell id -u)),,sudo) apt-get
 
-demo: setup
+demo-deps:
+	@command -v dot >/dev/null || { $(APT) update -qq && $(APT) install -y -qq graphviz >/dev/null; }
+
+system-deps: demo-deps
+	@command -v ccx >/dev/null && command -v chromium >/dev/null && command -v gcc >/dev/null || { \
+	  $(APT) update -qq && $(APT) install -y -qq calculix-ccx chromium gcc >/dev/null; }
+
+demo: setup demo-deps
 	$(BIN)/stage-sim report --out out
 
 test: setup system-deps

@@ -104,7 +104,7 @@ def amplifier_step(loop, current, integral, command, emf):
     return i, x, v, saturated.astype(float), (total - 0.5 * i) / loop.substeps
 
 
-def closed_loop_ss(loop, phases=12):
+def closed_loop_ss(loop, phases):
     """Unsaturated closed current loops as a discrete state space at loop.period, current command ->
     current, for `phases` independent phases: x = [i_1, x_1, i_2, x_2, ...], y = currents (A, B, C, D)."""
     eye = np.eye(phases)

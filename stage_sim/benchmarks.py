@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -89,29 +88,40 @@ def _reference_loop_rtf(n_states, n_io, duration, repeat):
 def _scenario_rtf(design, hardware, scenario, blocks, repeat):
     from .simulate import run
 
-    run(design, hardware, scenario, blocks=blocks)  # warm-up: numba kernels compiled/loaded
-    return statistics.median(run(design, hardware, scenario, blocks=blocks).real_time_factor for _ in range(repeat))
+    run(design, hardware, scenario, blocks)  # warm-up: numba kernels compiled/loaded
+    return statistics.median(run(design, hardware, scenario, blocks).real_time_factor for _ in range(repeat))
+
+
+def _tuned(design_path):
+    from .config import load_design, load_hardware
+    from .pipeline import evaluate
+
+    design, hardware = load_design(design_path), load_hardware()
+    return design, hardware, evaluate(design, hardware).blocks
 
 
 def bench_closed_loop(design_path, repeat=3, duration=0.5):
     """Closed-loop real-time factor (simulated s / wall s) of a 0.5 s hold at 10 kHz, 20 modes: nonlinear
     actuators (Halbach force with position-dependent commutation, PA12 saturation, sensor quantization)
     and the all-C++ linear option, with their ratios to an all-C++ LinearSystem loop of the same state
-    count measured in the same run."""
-    from .config import load_design, load_hardware
-    from .control.loops import loop_blocks
+    count measured in the same run. The fast path (`structure="fused"`) is the measured case; the
+    structured Diagram (the paper's Fig. 3 as named systems, the default for users) is reported beside it."""
     from .diagram import Scenario
 
-    design, hardware = load_design(design_path), load_hardware()
-    blocks = loop_blocks(design, hardware)
-    nonlinear = _scenario_rtf(design, hardware, Scenario("hold", duration, actuators="nonlinear"), blocks, repeat)
-    linear = _scenario_rtf(design, hardware, Scenario("hold", duration, actuators="linear"), blocks, repeat)
+    design, hardware, blocks = _tuned(design_path)
+    nonlinear = _scenario_rtf(design, hardware, Scenario("hold", duration, structure="fused"), blocks, repeat)
+    linear = _scenario_rtf(design, hardware, Scenario("hold", duration, actuators="linear", structure="fused"),
+                           blocks, repeat)
+    structured = _scenario_rtf(design, hardware, Scenario("hold", duration), blocks, repeat)
+    structured_linear = _scenario_rtf(design, hardware, Scenario("hold", duration, actuators="linear"), blocks, repeat)
     n_states = blocks.closed_loop_matrix().shape[0]
-    ref = _reference_loop_rtf(n_states, 8, duration, repeat)
+    ref = _reference_loop_rtf(n_states, blocks.n_f, duration, repeat)
     return {"case": "closed_loop", "design": str(design_path), "duration_s": duration, "sample_rate_hz": 1 / blocks.dt,
             "flexible_modes": blocks.plant.plant.n_eta - 6, "closed_loop_states": n_states,
             "rtf_nonlinear_median": nonlinear, "rtf_linear_median": linear, "rtf_reference_cpp_median": ref,
             "nonlinear_to_reference": nonlinear / ref, "linear_to_reference": linear / ref,
+            "rtf_structured_nonlinear_median": structured, "rtf_structured_linear_median": structured_linear,
+            "structured_to_fast_nonlinear": structured / nonlinear, "structured_to_fast_linear": structured_linear / linear,
             "goal_nonlinear": 5.0, "goal_linear": 20.0, "repeat": repeat}
 
 
@@ -119,20 +129,15 @@ def bench_scan(design_path, repeat=3):
     """The scan scenario (0.5 s, 10 kHz, 20 modes, nonlinear actuators) real-time factor."""
     import dataclasses
 
-    from .config import load_design, load_hardware, load_scenario
-    from .control.loops import loop_blocks
-    from .diagram import Scenario
-    from .setpoints import profile_from_settings
+    from .config import load_scenario
+    from .paths import scenario_path
+    from .simulate import scenario_from_settings
 
-    root = Path(__file__).resolve().parents[1]
-    settings = load_scenario(root / "scenarios" / "scan_move.toml")
-    settings = dataclasses.replace(settings, duration=0.5)
-    design, hardware = load_design(design_path), load_hardware()
-    blocks = loop_blocks(design, hardware)
-    profile = profile_from_settings(settings, blocks.channels, blocks.dt)
-    sc = Scenario(settings.name, settings.duration, profile, "nonlinear", True, True, 0)
+    settings = dataclasses.replace(load_scenario(scenario_path("scan_move.toml")), duration=0.5)
+    design, hardware, blocks = _tuned(design_path)
+    sc = scenario_from_settings(settings, blocks, structure="fused")
     rtf = _scenario_rtf(design, hardware, sc, blocks, repeat)
-    ref = _reference_loop_rtf(blocks.closed_loop_matrix().shape[0], 8, 0.5, repeat)
+    ref = _reference_loop_rtf(blocks.closed_loop_matrix().shape[0], blocks.n_f, 0.5, repeat)
     return {"case": "scan_scenario", "design": str(design_path), "duration_s": 0.5, "rtf_median": rtf,
             "rtf_reference_cpp_median": ref, "ratio_to_reference": rtf / ref, "goal": 5.0, "repeat": repeat}
 
@@ -140,12 +145,11 @@ def bench_scan(design_path, repeat=3):
 def bench_playback(design_path, repeat=3):
     """Meshcat frames sent per second for the default mesh (no browser connected)."""
     from .config import load_design
-    from .fem import modal_analysis
-    from .geometry import build_stage
+    from .pipeline import modal_model
     from .viz.meshcat_view import frame_rate, start_meshcat
 
     design = load_design(design_path)
-    model = modal_analysis(build_stage(design), 20)
+    model = modal_model(design)
     meshcat = start_meshcat()
     rates = [frame_rate(meshcat, model, 100) for _ in range(repeat)]
     return {"case": "playback", "design": str(design_path), "nodes": int(len(model.nodes)),

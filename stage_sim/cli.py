@@ -7,6 +7,11 @@ import sys
 import time
 
 from .errors import ModelError, SimulationError
+from .paths import model_path
+
+HARDWARE = str(model_path("hardware.toml"))
+BASELINE = str(model_path("stage_baseline.toml"))
+PROPOSED = str(model_path("stage_proposed.toml"))
 
 
 def _progress(msg):
@@ -14,7 +19,27 @@ def _progress(msg):
 
 
 def _emit(args, data, text):
-    print(json.dumps(data, indent=2) if args.json else text)
+    from .present import json_text
+
+    print(json_text(data).rstrip() if args.json else text)
+
+
+def _check_output(path, suffixes, option):
+    """Validate an output path before any work: its suffix, and that its folder can be created/written."""
+    import os
+    from pathlib import Path
+
+    p = Path(path)
+    if suffixes and p.suffix.lower() not in suffixes:
+        raise ModelError("<command line>", option, str(path), f"the file must end in one of {list(suffixes)}")
+    parent = p.parent if str(p.parent) else Path(".")
+    probe = parent
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir() or not os.access(probe, os.W_OK):
+        raise ModelError("<command line>", option, str(path), f"cannot write into {probe} (not a writable folder)")
+    if p.is_dir():
+        raise ModelError("<command line>", option, str(path), "is a folder; give a file name")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -45,9 +70,10 @@ def cmd_modes(args):
         _progress(f"[modes] wrote {args.plot}")
     g = design.geometry
     mesh = stage.shell_mesh
+    theta = dict(zip(g.names(), g.vector()))
     data = {
         "design": design.name, "file": design.path,
-        "theta_p_m": {k: getattr(g, k) for k in g.__dataclass_fields__},
+        "theta_p_m": theta,
         "mass_kg": {"structure": stage.structure_mass, "magnets": stage.magnet_mass, "total": stage.mass,
                     "fe_model": model.mass},
         "mesh": {"nodes": len(mesh.nodes), "shells": len(mesh.quads), "dof": 6 * len(mesh.nodes)},
@@ -57,9 +83,7 @@ def cmd_modes(args):
     }
     lines = [
         f"Stage '{design.name}' ({design.path})",
-        f"  theta_p: base {g.base_thickness * 1e3:.3f} mm, ribs {g.rib_height * 1e3:.2f} x "
-        f"{g.rib_width * 1e3:.2f} mm, diagonals {g.diagonal_height * 1e3:.2f} x {g.diagonal_width * 1e3:.2f} mm"
-        " (height x width)",
+        f"  theta_p ({design.layout.family}): " + ", ".join(f"{k} {v * 1e3:.3f} mm" for k, v in theta.items()),
         f"  mass: structure {stage.structure_mass:.4f} kg, magnets {stage.magnet_mass:.4f} kg, "
         f"total {stage.mass:.4f} kg (FE model {model.mass:.4f} kg)",
         f"  FE: {len(mesh.nodes)} nodes, {len(mesh.quads)} MITC4 shells, {6 * len(mesh.nodes)} DOF; "
@@ -74,38 +98,41 @@ def cmd_modes(args):
 # ----------------------------------------------------------------------------------------------
 def cmd_loops(args):
     from .config import load_design, load_hardware
-    from .control.loops import export_loops, loop_blocks, loop_gains, loop_table
+    from .control.loops import export_loops, loop_gains
+    from .pipeline import evaluate
+    from .present import loops_text
 
     hardware = load_hardware(args.hardware)
+    designs = [load_design(path) for path in args.design]  # every file validated before any work
+    for option, path, suffixes in (("--export", args.export, (".npz",)), ("--plot", args.plot, (".png",))):
+        if path:
+            _check_output(path, suffixes, option)
+    known = set().union(*(set(_channels(d)) for d in designs))
+    for ch in args.channels:
+        if ch not in known:
+            raise ModelError("<command line>", "--channels", ch, f"one of {sorted(known)}")
     results, curves = [], []
-    for path in args.design:
-        design = load_design(path)
-        _progress(f"[loops] {design.name}: modes, decoupling and tuning of {6 + design.control.controlled_modes} "
-                  "channels ...")
-        blocks = loop_blocks(design, hardware)
-        table = loop_table(design, hardware, blocks)
-        results.append(table)
-        omega, L, _, _ = loop_gains(blocks)
-        curves.append((design.name, omega, L, table["channels"]))
+    for design in designs:
+        ev = evaluate(design, hardware, progress=_progress)
+        results.append(ev.table)
+        omega, L, _, _ = loop_gains(ev.blocks)
+        curves.append((design.name, omega, L, ev.table["channels"]))
         if args.export:
-            out = args.export if len(args.design) == 1 else _suffixed(args.export, design.name)
-            export_loops(out, blocks)
+            out = args.export if len(designs) == 1 else _suffixed(args.export, design.name)
+            export_loops(out, ev.blocks)
             _progress(f"[loops] wrote {out}")
     if args.plot:
         from .viz.figures import plot_loop_gains
 
         plot_loop_gains(args.plot, curves, channels=tuple(args.channels))
         _progress(f"[loops] wrote {args.plot}")
-    lines = []
-    for t in results:
-        m = t["mimo"]
-        lines.append(f"Design '{t['design']}': MIMO closed loop {'stable' if m['stable'] else 'UNSTABLE'} "
-                     f"(spectral radius {m['spectral_radius']:.6f}), MIMO sensitivity peak {m['mimo_ms']:.2f}")
-        lines.append("  channel   bandwidth [Hz]    Ms   GM [dB]  PM [deg]")
-        for r in t["channels"]:
-            lines.append(f"  {r['channel']:8s}  {r['bandwidth_hz']:14.1f}  {r['ms']:5.2f}  {r['gain_margin_db']:7.1f}"
-                         f"  {r['phase_margin_deg']:8.1f}")
-    _emit(args, results, "\n".join(lines))
+    _emit(args, results, loops_text(results))
+
+
+def _channels(design):
+    from .control.decoupling import channel_names
+
+    return channel_names(design)
 
 
 def _suffixed(path, name):
@@ -143,62 +170,26 @@ def cmd_sweep(args):
 
 
 # ----------------------------------------------------------------------------------------------
-def _fmt_um(v):
-    return f"{v * 1e6:9.3f}"
-
-
-def metrics_table(results):
-    """Plain-text comparison of scenario metrics across designs (um, ms, A, V)."""
-    names = list(results)
-    lines = ["metric" + "".join(f"  {n:>14s}" for n in names)]
-
-    def row(label, get):
-        vals = []
-        for n in names:
-            try:
-                vals.append(get(results[n]))
-            except (KeyError, TypeError):
-                vals.append("-")
-        lines.append(f"{label:38s}" + "".join(f"  {v:>14s}" for v in vals))
-
-    first = results[names[0]]
-    for ch, r in first["channels"].items():
-        if "settling_time" in r or ch in (first.get("scan") or {}).get("channel", ""):
-            row(f"{ch}: peak tracking error [um]", lambda m, c=ch: f"{m['channels'][c]['peak_error'] * 1e6:.3f}")
-            row(f"{ch}: RMS tracking error [um]", lambda m, c=ch: f"{m['channels'][c]['rms_error'] * 1e6:.3f}")
-            if "settling_time" in r:
-                row(f"{ch}: settling time [ms]", lambda m, c=ch: f"{m['channels'][c]['settling_time'] * 1e3:.2f}")
-    for ch in ("z", "theta_x", "theta_y"):
-        row(f"{ch}: RMS tracking error [um or urad]", lambda m, c=ch: f"{m['channels'][c]['rms_error'] * 1e6:.3f}")
-    if first.get("scan"):
-        sc = first["scan"]["channel"]
-        for c in dict.fromkeys([sc, "z"]):
-            row(f"scan {c}: max |MA| [um]", lambda m, c=c: f"{m['scan']['ma_max'][c] * 1e6:.4f}")
-            row(f"scan {c}: max MSD [um]", lambda m, c=c: f"{m['scan']['msd_max'][c] * 1e6:.4f}")
-    row("peak phase current [A]", lambda m: f"{m['peak_current_a']:.2f}")
-    row("peak phase voltage [V]", lambda m: f"{m['peak_voltage_v']:.2f}")
-    row("saturated phases", lambda m: str(len(m["saturation_events"])))
-    row("peak flexible deflection at sensors [um]", lambda m: f"{m['peak_flexible_deflection_at_sensors_m'] * 1e6:.3f}")
-    row("sensors out of range", lambda m: str(len(m["sensor_out_of_range"])))
-    row("real-time factor", lambda m: f"{m['real_time_factor']:.1f}")
-    return "\n".join(lines)
-
-
-def scenario_main(default_settings, argv=None):
-    """Entry of the scenarios/*.py scripts: `stage-sim simulate` with their settings file as default."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not any(a.endswith(".toml") and not a.startswith("-") for a in argv[:1]):
-        argv = [str(default_settings)] + argv
-    return main(["simulate", *argv])
-
-
 def cmd_simulate(args):
-    from .config import load_hardware, load_scenario
+    from .config import load_design, load_hardware, load_scenario
+    from .pipeline import evaluate
+    from .present import metrics_table
     from .simulate import run_scenario
 
     settings = load_scenario(args.scenario)
     hardware = load_hardware(args.hardware)
-    results = run_scenario(settings, args.design, hardware, args.out, progress=_progress)
+    designs = [load_design(p) for p in args.design]  # every file validated before any work
+    names = [d.name for d in designs]
+    if len(set(names)) != len(names):
+        raise ModelError("<command line>", "--design", names, "the designs need distinct names (output files "
+                         "are named <scenario>_<design name>)")
+    _check_output(f"{args.out}/{settings.name}.png", (".png",), "--out")
+    if args.meshcat:
+        from .viz.meshcat_view import check_port
+
+        check_port(args.port)
+    evals = [evaluate(d, hardware, progress=_progress) for d in designs]
+    results = run_scenario(settings, evals, hardware, args.out, progress=_progress, structure=args.structure)
     _progress(f"[{settings.name}] wrote {args.out}/{settings.name}_*.npz/.csv/_metrics.json and "
               f"{args.out}/{settings.name}.png")
     for name, m in results.items():
@@ -209,19 +200,17 @@ def cmd_simulate(args):
             _progress(f"[{settings.name}] {name}: sensor {ev['sensor']} out of range at t = {ev['first_s']:.4f} s")
     _emit(args, results, metrics_table(results))
     if args.meshcat:
-        name = list(results)[-1]
-        _playback_log(f"{args.out}/{settings.name}_{name}.npz", args)
+        _playback_log(f"{args.out}/{settings.name}_{names[-1]}.npz", args)
 
 
 def _playback_log(path, args):
     from .config import load_design
-    from .fem import modal_analysis
-    from .geometry import build_stage
+    from .pipeline import modal_model
     from .simulate import load_log
 
     design_path, t, q = load_log(path)
     design = load_design(design_path)
-    model = modal_analysis(build_stage(design), max(design.control.n_modes, 20))
+    model = modal_model(design)
     q = q[:, :6 + model.n_modes]
     _play(model, t, q, args)
 
@@ -242,16 +231,13 @@ def _play(model, t, q, args):
 
 
 def cmd_playback(args):
-    from .errors import ModelError
-
     if args.mode is not None:
         from .config import load_design
-        from .fem import modal_analysis
-        from .geometry import build_stage
+        from .pipeline import modal_model
         from .viz.meshcat_view import mode_frames
 
         design = load_design(args.source)
-        model = modal_analysis(build_stage(design), max(design.control.n_modes, 20))
+        model = modal_model(design)
         t, q = mode_frames(model, args.mode)
         _progress(f"[playback] mode {args.mode}: {model.frequencies_hz[args.mode - 1]:.1f} Hz, "
                   f"{model.descriptions[args.mode - 1]}")
@@ -300,6 +286,8 @@ def build_parser():
     p = argparse.ArgumentParser(
         prog="stage-sim",
         description="Design and simulate lightweight maglev stages with actively controlled flexible modes.")
+    p.add_argument("--cache", metavar="DIR", help="cache directory for FE modes and compiled data (default: "
+                   "$STAGE_SIM_CACHE, else the user cache directory ~/.cache/stage-sim)")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     m = sub.add_parser("modes", help="free-free modes of a stage design (mass, frequencies, shapes)",
@@ -324,7 +312,7 @@ def build_parser():
                                     "||S||inf <= max_sensitivity (paper eq. 8, sampling and delay included), "
                                     "and check the MIMO closed loop by its eigenvalues.")
     lp.add_argument("design", nargs="+", help="one or more stage design files")
-    lp.add_argument("--hardware", default="models/hardware.toml", help="hardware file (default models/hardware.toml)")
+    lp.add_argument("--hardware", default=HARDWARE, help="hardware file (default: the shipped models/hardware.toml)")
     lp.add_argument("--plot", metavar="PNG", help="Bode plots of the loop gains (paper Fig. 5 style)")
     lp.add_argument("--channels", nargs="+", default=["y", "z"], metavar="CH",
                     help="channels to plot (default: y z; x y z theta_x theta_y theta_z q1)")
@@ -339,9 +327,9 @@ def build_parser():
                                    "both designs' loops (eq. 8), print Table 2 beside the paper's values and "
                                    "rewrite the two model files (unless --dry-run). The frequency targets are "
                                    "each file's [control] omega_low / omega_high / controlled_modes.")
-    c.add_argument("--baseline", default="models/stage_baseline.toml", help="baseline design file")
-    c.add_argument("--proposed", default="models/stage_proposed.toml", help="proposed design file")
-    c.add_argument("--hardware", default="models/hardware.toml", help="hardware file")
+    c.add_argument("--baseline", default=BASELINE, help="baseline design file (default: the shipped one)")
+    c.add_argument("--proposed", default=PROPOSED, help="proposed design file (default: the shipped one)")
+    c.add_argument("--hardware", default=HARDWARE, help="hardware file (default: the shipped models/hardware.toml)")
     c.add_argument("--algorithm", default="LN_COBYLA", choices=["LN_COBYLA", "LD_SLSQP"],
                    help="NLopt algorithm: LN_COBYLA (paper, derivative-free; default) or LD_SLSQP "
                         "(analytic eigenvalue sensitivities)")
@@ -357,9 +345,9 @@ def build_parser():
                                    "baseline family (all modes >= bound) vs actively controlled family "
                                    "(first mode controlled, the rest >= bound). Writes OUT/sweep.csv and "
                                    "OUT/sweep.png.")
-    w.add_argument("--baseline", default="models/stage_baseline.toml", help="baseline design file (family, start)")
-    w.add_argument("--proposed", default="models/stage_proposed.toml", help="proposed design file (family, start)")
-    w.add_argument("--hardware", default="models/hardware.toml", help="hardware file")
+    w.add_argument("--baseline", default=BASELINE, help="baseline design file (family, start; default: the shipped one)")
+    w.add_argument("--proposed", default=PROPOSED, help="proposed design file (family, start; default: the shipped one)")
+    w.add_argument("--hardware", default=HARDWARE, help="hardware file (default: the shipped models/hardware.toml)")
     w.add_argument("--baseline-bounds", type=float, nargs="+", default=[150, 200, 250, 300, 400], metavar="HZ",
                    help="first-mode bounds of the baseline family [Hz] (default 150 200 250 300 400)")
     w.add_argument("--controlled-bounds", type=float, nargs="+", default=[300, 450, 600, 800, 1000], metavar="HZ",
@@ -377,11 +365,14 @@ def build_parser():
                                     "Drake diagram of each design; print and save servo metrics (npz, CSV, "
                                     "JSON, PNG).")
     sm.add_argument("scenario", help="scenario settings, e.g. scenarios/step_move.toml")
-    sm.add_argument("--design", nargs="+", default=["models/stage_baseline.toml", "models/stage_proposed.toml"],
+    sm.add_argument("--design", nargs="+", default=[BASELINE, PROPOSED],
                     help="design files (default: baseline and proposed)")
-    sm.add_argument("--hardware", default="models/hardware.toml", help="hardware file")
+    sm.add_argument("--hardware", default=HARDWARE, help="hardware file (default: the shipped models/hardware.toml)")
     sm.add_argument("--out", default="out", help="output directory (default out)")
     _playback_options(sm)
+    sm.add_argument("--structure", choices=["blocks", "fused"], default="blocks",
+                    help="Diagram structure: blocks = the paper's Fig. 3 as named systems (default); fused = "
+                         "the fast path (one controller LinearSystem, one actuator step), equal to round-off")
     sm.add_argument("--meshcat", action="store_true", help="play the last design's run in Meshcat afterwards")
     sm.add_argument("--json", action="store_true", help="print JSON instead of a table")
     sm.set_defaults(func=cmd_simulate)
@@ -415,7 +406,7 @@ def build_parser():
                                    "runs and its ratio to a reference computation timed in the same run.")
     b.add_argument("--only", nargs="+", choices=sorted(CASES), default=sorted(CASES), metavar="CASE",
                    help=f"cases to run (default all: {', '.join(sorted(CASES))})")
-    b.add_argument("--design", default="models/stage_proposed.toml", help="design file (default proposed)")
+    b.add_argument("--design", default=PROPOSED, help="design file (default: the shipped proposed design)")
     b.add_argument("--repeat", type=int, default=5, help="runs per case for the median (default 5)")
     b.add_argument("--output", metavar="JSON", help="also write the results to this file")
     b.set_defaults(func=cmd_bench)
@@ -423,8 +414,13 @@ def build_parser():
 
 
 def main(argv=None):
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     try:
+        if args.cache:
+            from .paths import set_cache_dir
+
+            set_cache_dir(args.cache)
         args.func(args)
     except (ModelError, SimulationError) as exc:
         print(f"stage-sim {args.command}: error: {exc}", file=sys.stderr)

@@ -1,14 +1,22 @@
-"""The closed-loop Drake Diagram of the stage (public API: build_closed_loop).
+"""The closed-loop Drake Diagram of the stage (public API: build_closed_loop), the paper's Fig. 3.
 
-    setpoints -> (r - T_y y) -> controller bank -> + feedforward -> T_u -> actuators -> modal plant
-        ^                                                     (commutation, PA12, Halbach)    |
-        '---- T_y <- sensor read-out <- + noise <---------------------------------------------'
+By default (`structure="blocks"`) the Diagram is made of named systems a user can find and probe:
 
-Every linear block is a Drake C++ primitive built from control.loops.LoopBlocks, the same matrices the
-loop analysis uses. The actuators are either the nonlinear ActuatorChain (position-dependent Halbach
-force and DQ commutation, PA12 voltage/current saturation, back-EMF: one fused Python callback per
-step) or their linear model (a C++ LinearSystem); the sensor read-out (quantization, range) is the
-only other Python block and is left out in the all-linear option.
+    setpoints --reference/feedforward/noise--+
+                                             v
+    modal_plant --sensor_readings--> sensors --measurements--> T_y --> error --> C_x ... C_q1 -->
+        ^                                                  (r - T_y y)       (one per channel)
+        |                                                                                  |
+        +-- halbach <-- motion_hold <-- array_motion        feedforward_sum <-- efforts <--+
+              ^                                                   |
+              +-- pa12 <-- commutation <-- force_command <-- T_u <-+
+
+Every linear block is a Drake C++ primitive built from control.loops.LoopBlocks, the matrices the loop
+analysis uses. `structure="fused"` is the fast path: T_y, the SISO bank and T_u in one LinearSystem
+("controller") and commutation, PA12 and Halbach force in one discrete step ("actuator_chain", one
+Python callback); both structures give the same signals to round-off (tests/test_diagram.py).
+`actuators="linear"` replaces the actuator systems (and the quantizing read-out) by C++ linear models.
+Ports are named: `diagram.GetSubsystemByName("pa12").GetOutputPort("currents")`.
 """
 from __future__ import annotations
 
@@ -16,30 +24,35 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import (Demultiplexer, LogVectorOutput, Multiplexer,
-                                        TrajectorySource)
-from pydrake.trajectories import PiecewisePolynomial
+from pydrake.systems.primitives import Adder, Demultiplexer, LogVectorOutput, Multiplexer, ZeroOrderHold
 
 from .config import GRAVITY
-from .sensors import SensorModel, sensor_model
+from .errors import ModelError
+from .sensors import sensor_model
 from .setpoints import Profile
-from .systems.loop import SensorReadout, controller, linear_actuators, modal_plant, output_sizes
+from .systems import loop as blocks_lib
 
 ACTUATOR_MODES = ("nonlinear", "linear")
+STRUCTURES = ("blocks", "fused")
 
 
 @dataclass(frozen=True)
 class Scenario:
-    """What to simulate: duration, setpoints, and which physical effects are on."""
+    """What to simulate: duration, setpoints, which physical effects are on, and how the Diagram is built.
+
+    `disturbance` (optional): a function t -> (F,) extra force-channel forces (N) acting on the stage
+    (e.g. a cable-slab force), sampled once per controller period before the run."""
 
     name: str = "hold"
     duration: float = 0.02  # s
     profile: Profile | None = None  # references per channel; None holds the levitation set point
-    actuators: str = "nonlinear"  # "nonlinear" (ActuatorChain) or "linear" (all C++ primitives)
+    actuators: str = "nonlinear"  # "nonlinear" (commutation, PA12, Halbach) or "linear" (C++ primitives)
     noise: bool = True
     quantization: bool = True  # sensor resolution and measuring range (nonlinear actuators only)
     seed: int = 0
     initial_offset: tuple = field(default=())  # optional initial plant state offset (tests)
+    structure: str = "blocks"  # "blocks" (the paper's Fig. 3, named systems) or "fused" (fast path)
+    disturbance: object = None  # t (s) -> (F,) force-channel disturbance (N)
 
 
 def feedforward_advance(blocks):
@@ -92,93 +105,192 @@ def hold_profile(blocks, duration):
     return Profile(blocks.dt, z, z.copy())
 
 
-def _source(builder, profile, values, name):
-    t = profile.times
-    if len(t) < 2:
-        t, values = np.array([0.0, profile.dt]), np.vstack([values, values])
-    src = builder.AddSystem(TrajectorySource(PiecewisePolynomial.FirstOrderHold(t, values.T)))
-    src.set_name(name)
-    return src
-
-
-def build_closed_loop(design, hardware, scenario=Scenario(), blocks=None):
-    """(diagram, logs, info): the closed loop for a scenario; logs maps names to VectorLogSinks.
-
-    `blocks` (control.loops.LoopBlocks, tuned) is built when not given. info carries the blocks, the
-    profile and the systems whose contexts a caller sets (initial states, noise seed). Logged every
-    controller period: `plant` (filtered sensor readings 7, array motion 24, modal coordinates and
-    rates), `controller_input` ([readings or read-out 7, unit noise 7, reference n_c, feedforward n_c]),
-    and `forces` (8) or, with the nonlinear actuators, `actuator` (forces 8, currents 12, voltages 12,
-    saturation flags 12).
-    """
-    from .control.loops import loop_blocks
-
+def _check(design, hardware, scenario):
     if scenario.actuators not in ACTUATOR_MODES:
-        from .errors import ModelError
-
         raise ModelError("<scenario>", "actuators", scenario.actuators, f"one of {ACTUATOR_MODES}")
+    if scenario.structure not in STRUCTURES:
+        raise ModelError("<scenario>", "structure", scenario.structure, f"one of {STRUCTURES}")
     if scenario.actuators == "nonlinear" and hardware.sampling.delay_samples != 1:
-        from .errors import ModelError
-
         raise ModelError(hardware.path, "sampling.delay_samples", hardware.sampling.delay_samples,
                          "the nonlinear actuator chain holds one sample of computation delay: use 1, or "
                          "actuators = 'linear' for the paper's sampling-only analysis (0)")
-    blocks = blocks or loop_blocks(design, hardware)
+
+
+def build_closed_loop(design, hardware, scenario: Scenario, blocks):
+    """(diagram, logs, info): the closed loop of tuned `blocks` (control.loops.LoopBlocks) for a scenario.
+
+    logs maps names to VectorLogSinks, logged every controller period: `plant` (the modal plant's
+    stacked outputs, systems.loop.plant_output_groups), `controller_input` ([measurements S, reference
+    n_c, feedforward n_c]) and `actuator` (nonlinear: forces F, phase currents, voltages, saturation
+    flags; linear: forces F). info carries the blocks, the profile, the systems whose contexts a caller
+    sets (initial states) and the names of every logged column (`log_names`).
+    """
+    _check(design, hardware, scenario)
     profile = scenario.profile or hold_profile(blocks, scenario.duration)
-    n_c, dt = blocks.n_c, blocks.dt
-    linear = scenario.actuators == "linear"
-    sensors = sensor_model(hardware)
+    n_c, dt, n_s, n_f = blocks.n_c, blocks.dt, blocks.n_s, blocks.n_f
+    linear, fused = scenario.actuators == "linear", scenario.structure == "fused"
+    sensors = sensor_model(design, hardware)
     b = DiagramBuilder()
 
-    plant = b.AddSystem(modal_plant(blocks))
-    split = b.AddSystem(Demultiplexer(output_sizes(blocks)))
-    b.Connect(plant.get_output_port(0), split.get_input_port(0))
-    readings, motion = split.get_output_port(0), split.get_output_port(1)
-    # references, feedforward and (pre-drawn, seeded) unit sensor noise from one C++ TrajectorySource
+    plant = b.AddSystem(blocks_lib.modal_plant(blocks))
     T = profile.position.shape[0]
-    w = (np.random.default_rng(scenario.seed).standard_normal((T, 7)) if scenario.noise else np.zeros((T, 7)))
-    setpoints = _source(b, profile, np.hstack([w, measured_reference(blocks, profile), feedforward(blocks, profile)]),
-                        "setpoints")
-    if linear:  # noise added inside the controller's input matrix
-        parts = [readings, setpoints.get_output_port(0)]
-    else:  # the read-out adds noise, clips to the range and quantizes (Python, feed-through)
-        readout = b.AddSystem(SensorReadout(sensors if scenario.quantization else _ideal(sensors), n_c))
-        b.Connect(readings, readout.GetInputPort("readings"))
-        b.Connect(setpoints.get_output_port(0), readout.GetInputPort("setpoints"))
-        parts = [readout.GetOutputPort("readout"), setpoints.get_output_port(0)]
-    mux = b.AddSystem(Multiplexer([p.size() for p in parts]))
-    for i, p in enumerate(parts):
-        b.Connect(p, mux.get_input_port(i))
-    ctrl = b.AddSystem(controller(blocks, sensors.noise_rms if linear else np.zeros(7)))
-    b.Connect(mux.get_output_port(0), ctrl.get_input_port(0))
-    command = ctrl.get_output_port(0)
-
+    w = np.random.default_rng(scenario.seed).standard_normal((T, n_s)) if scenario.noise else np.zeros((T, n_s))
+    sp = b.AddSystem(blocks_lib.setpoints(profile.times, w, measured_reference(blocks, profile),
+                                          feedforward(blocks, profile)))
     if linear:
-        act = b.AddSystem(linear_actuators(blocks))
-        b.Connect(command, act.get_input_port(0))
-        forces = act.get_output_port(0)
+        readout = b.AddSystem(blocks_lib.linear_sensors(sensors))
     else:
+        readout = b.AddSystem(blocks_lib.SensorReadout(sensors if scenario.quantization else sensors.ideal()))
+        readout.set_name("sensors")
+    b.Connect(plant.GetOutputPort("sensor_readings"), readout.GetInputPort("sensor_readings"))
+    b.Connect(sp.GetOutputPort("noise"), readout.GetInputPort("noise"))
+    measurements = readout.GetOutputPort("measurements")
+
+    if fused:
+        ctrl = b.AddSystem(blocks_lib.fused_controller(blocks))
+        b.Connect(measurements, ctrl.GetInputPort("measurements"))
+        b.Connect(sp.GetOutputPort("reference"), ctrl.GetInputPort("reference"))
+        b.Connect(sp.GetOutputPort("feedforward"), ctrl.GetInputPort("feedforward"))
+        command, controller_input = ctrl.GetOutputPort("force_command"), ctrl.GetOutputPort("inputs")
+        controllers = [ctrl.GetSubsystemByName("decoupling_bank_recoupling")]
+    else:
+        command, controllers = _structured_controller(b, blocks, measurements, sp)
+        log_mux = b.AddSystem(Multiplexer([n_s, n_c, n_c]))
+        log_mux.set_name("controller_input")
+        for i, port in enumerate((measurements, sp.GetOutputPort("reference"), sp.GetOutputPort("feedforward"))):
+            b.Connect(port, log_mux.get_input_port(i))
+        controller_input = log_mux.get_output_port(0)
+
+    motion = plant.GetOutputPort("array_motion")
+    holds = []
+    if linear:
+        act = b.AddSystem(blocks_lib.linear_actuators(blocks))
+        b.Connect(command, act.GetInputPort("force_command"))
+        forces = telemetry = act.GetOutputPort("forces")
+        actuator_systems = {"actuators": act.GetSubsystemByName("actuator_pipeline")}
+    elif fused:
         from .systems.actuators import ActuatorChain
 
         act = b.AddSystem(ActuatorChain(design, hardware))
+        act.set_name("actuator_chain")
         b.Connect(command, act.GetInputPort("force_command"))
         b.Connect(motion, act.GetInputPort("array_motion"))
-        forces = act.GetOutputPort("forces")
-    b.Connect(forces, plant.get_input_port(0))
+        forces, telemetry = act.GetOutputPort("forces"), act.GetOutputPort("telemetry")
+        actuator_systems = {"chain": act}
+    else:
+        forces, telemetry, actuator_systems, holds = _structured_actuators(b, design, hardware, command, motion, dt)
+    if scenario.disturbance is not None:
+        forces = _add_disturbance(b, forces, scenario.disturbance, profile, n_f)
+    b.Connect(forces, plant.GetInputPort("forces"))
 
-    logs = {"plant": LogVectorOutput(plant.get_output_port(0), b, dt),
-            "controller_input": LogVectorOutput(mux.get_output_port(0), b, dt)}
-    if linear:
-        logs["forces"] = LogVectorOutput(forces, b, dt)
-    else:  # forces, currents, voltages and saturation in one log (each logger costs ~0.7 us per step)
-        logs["actuator"] = LogVectorOutput(act.GetOutputPort("telemetry"), b, dt)
+    logs = {"plant": LogVectorOutput(plant.GetOutputPort("outputs"), b, dt),
+            "controller_input": LogVectorOutput(controller_input, b, dt),
+            "actuator": LogVectorOutput(telemetry, b, dt)}
     diagram = b.Build()
     diagram.set_name(f"stage_{design.name}_{scenario.name}")
-    info = {"blocks": blocks, "profile": profile, "plant": plant, "actuators": act, "controller": ctrl,
-            "sensors": sensors, "noise_added_in_controller": linear}
+    groups = blocks_lib.plant_output_groups(blocks)
+    names = {"plant": sum(groups.values(), ()),
+             "controller_input": sensors.names + tuple(f"reference.{c}" for c in blocks.channels)
+             + tuple(f"feedforward.{c}" for c in blocks.channels),
+             "actuator": _telemetry_names(design, linear)}
+    info = {"blocks": blocks, "profile": profile, "plant": plant.GetSubsystemByName("modal_dynamics"),
+            "actuators": actuator_systems, "controllers": controllers, "motion_holds": holds,
+            "sensors": sensors, "log_names": names, "plant_groups": groups, "linear": linear}
     return diagram, logs, info
 
 
-def _ideal(sensors):
-    """A read-out without range clipping and with negligible quantization (quantization=False)."""
-    return SensorModel(sensors.noise_rms, np.full(7, 1e-15), np.full(7, -np.inf), np.full(7, np.inf))
+def _structured_controller(b, blocks, measurements, sp):
+    """T_y, error, the SISO controllers by channel, feedforward sum and T_u as separate named systems."""
+    n_c = blocks.n_c
+    ty = b.AddSystem(blocks_lib.matrix_gain(blocks.T_y, "T_y"))
+    b.Connect(measurements, ty.get_input_port(0))
+    err = b.AddSystem(blocks_lib.error_block(n_c))
+    b.Connect(sp.GetOutputPort("reference"), err.GetInputPort("reference"))
+    b.Connect(ty.get_output_port(0), err.GetInputPort("decoupled"))
+    split = b.AddSystem(Demultiplexer(n_c, 1))
+    split.set_name("channel_errors")
+    b.Connect(err.GetOutputPort("error"), split.get_input_port(0))
+    join = b.AddSystem(Multiplexer(n_c))
+    join.set_name("channel_efforts")
+    controllers = []
+    for k, c in enumerate(blocks_lib.siso_controllers(blocks)):
+        c = b.AddSystem(c)
+        b.Connect(split.get_output_port(k), c.get_input_port(0))
+        b.Connect(c.get_output_port(0), join.get_input_port(k))
+        controllers.append(c)
+    ffsum = b.AddSystem(Adder(2, n_c))
+    ffsum.set_name("feedforward_sum")
+    b.Connect(join.get_output_port(0), ffsum.get_input_port(0))
+    b.Connect(sp.GetOutputPort("feedforward"), ffsum.get_input_port(1))
+    tu = b.AddSystem(blocks_lib.matrix_gain(blocks.T_u, "T_u"))
+    b.Connect(ffsum.get_output_port(0), tu.get_input_port(0))
+    return tu.get_output_port(0), controllers
+
+
+def _structured_actuators(b, design, hardware, command, motion, dt):
+    """Commutation -> PA12 amplifiers -> Halbach actuators as separate systems. The Halbach block reads
+    the array position latched at the period start (a C++ ZeroOrderHold), the force-per-period model
+    of the fused chain."""
+    from .systems.actuators import Commutation, HalbachActuators, PA12Amplifiers
+
+    com = b.AddSystem(Commutation(design, hardware))
+    com.set_name("commutation")
+    pa12 = b.AddSystem(PA12Amplifiers(design, hardware))
+    pa12.set_name("pa12")
+    hal = b.AddSystem(HalbachActuators(design, hardware))
+    hal.set_name("halbach")
+    hold = b.AddSystem(ZeroOrderHold(dt, com.model.n_motion))
+    hold.set_name("motion_hold")
+    b.Connect(command, com.GetInputPort("force_command"))
+    b.Connect(motion, com.GetInputPort("array_motion"))
+    b.Connect(com.GetOutputPort("current_command"), pa12.GetInputPort("current_command"))
+    b.Connect(motion, pa12.GetInputPort("array_motion"))
+    b.Connect(motion, hold.get_input_port(0))
+    b.Connect(hold.get_output_port(0), hal.GetInputPort("array_motion"))
+    b.Connect(pa12.GetOutputPort("currents"), hal.GetInputPort("currents"))
+    tel = b.AddSystem(Multiplexer([com.model.n_forces] + [com.model.n_phases] * 3))
+    tel.set_name("actuator_telemetry")
+    for i, port in enumerate((hal.GetOutputPort("forces"), pa12.GetOutputPort("currents"),
+                              pa12.GetOutputPort("voltages"), pa12.GetOutputPort("saturated"))):
+        b.Connect(port, tel.get_input_port(i))
+    return (hal.GetOutputPort("forces"), tel.get_output_port(0), {"pa12": pa12, "halbach": hal, "commutation": com},
+            [hold])
+
+
+def _add_disturbance(b, forces, disturbance, profile, n_f):
+    """forces + a sampled external force-channel disturbance (a TrajectorySource, first-order hold)."""
+    from pydrake.systems.primitives import TrajectorySource
+    from pydrake.trajectories import PiecewisePolynomial
+
+    t = profile.times
+    values = np.array([np.broadcast_to(np.asarray(disturbance(ti), float), (n_f,)) for ti in t])
+    if not np.all(np.isfinite(values)):
+        raise ModelError("<scenario>", "disturbance", "non-finite", "the disturbance must return finite forces (N)")
+    if len(t) < 2:
+        t, values = np.array([0.0, 1.0]), np.vstack([values, values])
+    src = b.AddSystem(TrajectorySource(PiecewisePolynomial.FirstOrderHold(t, values.T)))
+    src.set_name("disturbance")
+    add = b.AddSystem(Adder(2, n_f))
+    add.set_name("disturbance_sum")
+    b.Connect(forces, add.get_input_port(0))
+    b.Connect(src.get_output_port(0), add.get_input_port(1))
+    return add.get_output_port(0)
+
+
+def _telemetry_names(design, linear):
+    from .instruments import force_names, telemetry_names
+
+    return force_names(design) if linear else telemetry_names(design)
+
+
+def diagram_svg(diagram, max_depth: int = 1) -> str:
+    """SVG picture of the Diagram (Graphviz `dot`; the paper's Fig. 3 for the default structure)."""
+    import shutil
+    import subprocess
+
+    dot = diagram.GetGraphvizString(max_depth=max_depth)
+    exe = shutil.which("dot")
+    if exe is None:
+        raise ModelError("<system>", "graphviz", "dot", "Graphviz 'dot' is needed for the diagram picture "
+                         "(Debian: apt-get install graphviz; `make demo` installs it)")
+    return subprocess.run([exe, "-Tsvg"], input=dot, capture_output=True, text=True, check=True, timeout=60).stdout

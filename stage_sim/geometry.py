@@ -1,6 +1,7 @@
 """theta_p -> rib layout, watertight trimesh solid (mass, inertia, STL) and the conforming shell mesh.
 
-Stage frame (DESIGN.md): origin at the centre of the base's bottom face, z up; ribs on top of the base,
+The cross + frame + diagonals layout family (layouts.CrossDiagonalLayout). Stage frame
+(docs/architecture.md): origin at the centre of the base's bottom face, z up; ribs on top of the base,
 magnet arrays bonded under the four corners (z in [-t_m, 0]).
 
 The shell mesh conforms to every rib line and to both diagonals with quadrilaterals only:
@@ -16,6 +17,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from .instruments import footprints
 
 BASE, MAGNET, RIB, DIAGONAL = 0, 1, 2, 3
 SOLID_MIN_HEIGHT = 1e-6  # m: thinner diagonal ribs are left out of the boolean solid (not a volume; < 3 mg)
@@ -60,9 +63,9 @@ def grid_lines(design):
     rate ~0.8 in h without it and ~1.5 with it, tests/test_fem.py).
     """
     half = design.layout.size / 2
-    mag = design.magnets
-    edge = mag.inner_edge(design.layout.size)
-    required = {0.0, half, edge, half - mag.corner_inset}
+    fp = np.abs(footprints(design))  # edges of every magnet footprint, folded into the first quadrant
+    edge = float(fp.min())  # the arrays' edge nearest the centre: where the thin base meets a block
+    required = {0.0, half, *(float(v) for v in fp.ravel())}
     required.update(design.layout.rib_lines)
     pos = sorted(r for r in required if 0.0 <= r <= half)
     coarse_h = 2.0 * design.mesh.element_size
@@ -146,10 +149,10 @@ def build_shell_mesh(design):
     base_xy = np.concatenate(xy)
     n_base = len(base_xy)
     quads = np.array(quads, dtype=np.int64)
-    inner = design.magnets.inner_edge(design.layout.size)
-    outer = half - design.magnets.corner_inset
     cxy = base_xy[quads].mean(1)
-    in_magnet = np.all((np.abs(cxy) > inner) & (np.abs(cxy) < outer), axis=1)
+    in_magnet = np.zeros(len(quads), bool)
+    for lo, hi in footprints(design):
+        in_magnet |= np.all((cxy > lo) & (cxy < hi), axis=1)
     parts = [np.where(in_magnet, MAGNET, BASE)]
 
     # Rib lines as sequences of fine-grid base nodes.
@@ -259,22 +262,17 @@ def build_solid(design):
             bar.apply_translation([0, 0, t + g.diagonal_height / 2])
             parts.append(trimesh.boolean.intersection([bar, clip], engine="manifold"))
     structure = trimesh.boolean.union(parts, engine="manifold")
-    mag = design.magnets
-    magnets = []
-    inner, outer = mag.inner_edge(design.layout.size), half - mag.corner_inset
-    for sx in (-1, 1):
-        for sy in (-1, 1):
-            xs, ys = sorted([sx * inner, sx * outer]), sorted([sy * inner, sy * outer])
-            magnets.append(_box([xs[0], ys[0], -mag.thickness], [xs[1], ys[1], 0.0]))
-    magnets = trimesh.util.concatenate(magnets)
+    tm = design.magnets.thickness
+    magnets = trimesh.util.concatenate([_box([lo[0], lo[1], -tm], [hi[0], hi[1], 0.0])
+                                        for lo, hi in footprints(design)])
     return structure, magnets
 
 
 def build_stage(design):
-    """Solid model and shell mesh of a design (public API, DESIGN.md)."""
+    """Solid model and shell mesh of a design, from its layout family (public API)."""
     import trimesh
 
-    structure, magnets = build_solid(design)
+    structure, magnets = design.layout.solid(design)
     rho_s, rho_m = design.stage_material.density, design.magnet_material.density
     m_s, m_m = structure.volume * rho_s, magnets.volume * rho_m
     com = (structure.center_mass * m_s + magnets.center_mass * m_m) / (m_s + m_m)
@@ -284,4 +282,4 @@ def build_stage(design):
         inertia += body.moment_inertia * mass / body.volume + mass * (d @ d * np.eye(3) - np.outer(d, d))
     solid = trimesh.boolean.union([structure, magnets], engine="manifold")
     return Stage(design=design, solid=solid, structure_mass=m_s, magnet_mass=m_m, center_of_mass=com,
-                 inertia=inertia, shell_mesh=build_shell_mesh(design))
+                 inertia=inertia, shell_mesh=design.layout.shell_mesh(design))

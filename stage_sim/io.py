@@ -27,6 +27,20 @@ def write_text(path, text):
     atomic_write(path, lambda tmp: Path(tmp).write_text(text))
 
 
+def write_npz(path, compressed=False, **arrays):
+    """Write an .npz atomically to exactly `path` (numpy appends '.npz' to file *names*, so the arrays go
+    through an open file object)."""
+    import numpy as np
+
+    save = np.savez_compressed if compressed else np.savez
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            save(f, **arrays)
+
+    atomic_write(path, write)
+
+
 def process_pool(workers):
     """A process pool whose workers each use one BLAS thread (the workers run in parallel already;
     2 processes x 2 BLAS threads on 2 cores ran the FE solves 3x slower)."""

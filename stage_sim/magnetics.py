@@ -327,16 +327,3 @@ def peak_force(motor, amplifier, gap=None, vertical=0.0):
     k = 1.5 * motor.force_constant(gap)
     i_d = np.asarray(vertical, float) / k
     return k * np.sqrt(np.maximum(peak_current(motor, amplifier) ** 2 - i_d ** 2, 0.0))
-
-
-# ----------------------------------------------------------------------------------------------
-# pinwheel layout (DESIGN.md): arrays 1..4 at (+c,+c), (-c,+c), (-c,-c), (+c,-c) with
-# c = design.magnets.center_offset(size); 1 and 3 push along +x, 2 and 4 along +y, all along +z
-# ----------------------------------------------------------------------------------------------
-THRUST_AXES = np.array([0, 1, 0, 1])  # stage axis (x = 0, y = 1) along which array k pushes
-
-
-def motion_indices():
-    """Indices into array_motion (24: dx, dy, dz per array, then their rates) of each array's
-    thrust-axis displacement and vertical displacement; add 12 for the velocities."""
-    return 3 * np.arange(4) + THRUST_AXES, 3 * np.arange(4) + 2

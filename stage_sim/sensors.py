@@ -1,10 +1,9 @@
-"""Sensor read-out: noise level, resolution (quantization) and measuring range of the seven sensors.
+"""Sensor read-out: noise level, resolution (quantization) and measuring range of the design's sensors.
 
-Order (plant.SENSOR_NAMES): four inductive z sensors (DW-AS-509-M8-390), the x laser and two y lasers
-(LK-H152); values and sources in models/hardware.toml. The sensors' bandwidth is part of the sampled
-plant (plant.py); white noise is added before the read-out (systems: a seeded Drake RandomSource).
-Readings are displacements from the levitation set point (m); the inductive range is checked on the
-target distance standoff + z, the lasers' on the displacement about the reference distance.
+One entry per `[[sensors]]` of the design, in that order; the values come from each sensor's type in
+hardware.toml `[sensor_types]` (stage_sim.instruments: a kind's `limits()` gives the measuring range as
+a displacement from the levitation set point). The sensors' bandwidth is part of the sampled plant
+(plant.py); white noise is added before the read-out (systems: a seeded noise source).
 """
 from __future__ import annotations
 
@@ -12,13 +11,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .instruments import sensor_names, sensor_types
+
 
 @dataclass(frozen=True)
 class SensorModel:
-    noise_rms: np.ndarray  # (7,) m
-    resolution: np.ndarray  # (7,) m, > 0
-    low: np.ndarray  # (7,) lowest reading inside the measuring range (m, displacement)
-    high: np.ndarray  # (7,)
+    names: tuple  # (S,) sensor names
+    noise_rms: np.ndarray  # (S,) m
+    resolution: np.ndarray  # (S,) m, > 0
+    low: np.ndarray  # (S,) lowest reading inside the measuring range (m, displacement)
+    high: np.ndarray  # (S,)
 
     def read(self, y):
         """Readings clipped to the measuring range and quantized to the resolution."""
@@ -28,12 +30,15 @@ class SensorModel:
         """Boolean mask of readings outside the measuring range (same shape as y)."""
         return (y < self.low) | (y > self.high)
 
+    def ideal(self) -> "SensorModel":
+        """The same sensors without range clipping and with negligible quantization."""
+        n = len(self.names)
+        return SensorModel(self.names, self.noise_rms, np.full(n, 1e-15), np.full(n, -np.inf), np.full(n, np.inf))
 
-def sensor_model(hardware):
-    ind, las = hardware.inductive, hardware.laser
-    return SensorModel(
-        noise_rms=np.array([ind.noise_rms] * 4 + [las.noise_rms] * 3),
-        resolution=np.array([ind.resolution] * 4 + [las.resolution] * 3),
-        low=np.array([ind.range_min - ind.standoff] * 4 + [-las.range] * 3),
-        high=np.array([ind.range_max - ind.standoff] * 4 + [las.range] * 3),
-    )
+
+def sensor_model(design, hardware) -> SensorModel:
+    """The read-out of a design's sensors on the given hardware."""
+    kinds = sensor_types(design, hardware)
+    limits = np.array([k.limits() for k in kinds], float).reshape(-1, 2)
+    return SensorModel(names=sensor_names(design), noise_rms=np.array([k.noise_rms for k in kinds]),
+                       resolution=np.array([k.resolution for k in kinds]), low=limits[:, 0], high=limits[:, 1])

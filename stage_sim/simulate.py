@@ -1,7 +1,11 @@
-"""Run a scenario on the closed-loop Diagram and return a log with servo metrics.
+"""Run a scenario on the closed-loop Diagram and return a log whose signals are read by name.
 
-A diverging run stops early: a Simulator monitor watches the plant state every step and the run ends
-with SimulationError naming the channel and the time; nothing is written for it.
+    log = run(design, hardware, Scenario("hold", 0.05), blocks)
+    log["forces"]["array_1.vertical"], log["measurements"]["z1"], log["currents"]["array_2.phase_B.current"]
+
+A diverging run stops early and names the channel: every controller period a cheap monitor watches
+the plant state for blow-up (any modal coordinate beyond 1 m or not finite), and every `CHECK_PERIOD`
+each channel is checked in its own units against DIVERGENCE_LIMITS; nothing is written for such a run.
 """
 from __future__ import annotations
 
@@ -12,60 +16,88 @@ import numpy as np
 from pydrake.systems.analysis import Simulator, SimulatorStatus
 from pydrake.systems.framework import EventStatus
 
-from .diagram import Scenario, build_closed_loop
+from .diagram import Scenario, build_closed_loop, feedforward
 from .errors import SimulationError
-from .plant import FORCE_CHANNELS, SENSOR_NAMES
 
-DIVERGENCE_LIMIT = 5e-3  # m (or rad): a modal coordinate this large means the loop has gone unstable
+# |true tracking error| beyond which a loop counts as unstable: translations (m), rotations (rad), and the
+# flexible deflection at any sensor (m)
+DIVERGENCE_LIMITS = {"translation": 5e-3, "rotation": 5e-3, "deflection": 1e-3}
+BLOW_UP = 1.0  # any modal coordinate this large (or not finite) ends the run at once
+CHECK_PERIOD = 5e-3  # s between the per-channel checks
+
+
+@dataclass(frozen=True)
+class NamedSignals:
+    """Columns of a logged signal group, by name: `group["z1"]` (T,), `group[["z1", "z2"]]` (T, 2)."""
+
+    names: tuple
+    data: np.ndarray  # (T, len(names))
+
+    def __getitem__(self, key):
+        if isinstance(key, str):
+            return self.data[:, self.index(key)]
+        return self.data[:, [self.index(k) for k in key]]
+
+    def index(self, name: str) -> int:
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise KeyError(f"no signal '{name}'; signals here: {list(self.names)}") from None
 
 
 @dataclass
 class SimulationLog:
+    """A run: time base, and named signal groups (signals[group][name]). Groups: sensor_readings (S,
+    filtered, noise-free, m), measurements (S, what the controller read), reference and feedforward
+    (n_c, controller reference and efforts), modal_coordinates (eta and rates), array_motion (6A),
+    forces (F, N) and, with the nonlinear actuators, currents (A), voltages (V), saturated (flags)."""
+
     design: str  # design file
     scenario: str
     channels: tuple
     t: np.ndarray
-    signals: dict  # name -> (T, k) arrays
+    signals: dict  # group -> NamedSignals
     wall_time: float
     info: dict = field(default_factory=dict)
+
+    def __getitem__(self, group: str) -> NamedSignals:
+        return self.signals[group]
 
     @property
     def real_time_factor(self):
         return (self.t[-1] - self.t[0]) / self.wall_time if self.wall_time > 0 else np.inf
 
-    # derived signals --------------------------------------------------------------------------
     @property
     def n_c(self):
         return len(self.channels)
 
     @property
     def reference(self):
-        """The setpoint (m, rad); the controller compared it, sensor-filtered, with the readings."""
+        """(T, n_c) the setpoint (m, rad); the controller compared it, sensor-filtered, with the readings."""
         return self.info["profile"].position[:len(self.t)]
 
     @property
     def controller_reference(self):
-        return self.signals["controller_input"][:, -2 * self.n_c:-self.n_c]
+        return self.signals["reference"].data
 
     @property
     def feedforward(self):
-        return self.signals["controller_input"][:, -self.n_c:]
+        return self.signals["feedforward"].data
 
     @property
     def modal(self):
         """(T, 2 n_eta) modal coordinates and rates (true, noise-free)."""
-        return self.signals["plant"][:, 31:]
+        return self.signals["modal_coordinates"].data
 
     @property
     def position(self):
         """(T, n_c) true controlled coordinates (rigid CoM motion, q1)."""
-        return self.modal[:, :self.n_c]
+        return self.signals["modal_coordinates"][list(self.channels)]
 
     @property
     def forces(self):
-        """(T, 8) force channels applied to the plant (N)."""
-        s = self.signals
-        return s["forces"] if "forces" in s else s["actuator"][:, :8]
+        """(T, F) force channels applied to the plant by the actuators (N)."""
+        return self.signals["forces"].data
 
     @property
     def tracking_error(self):
@@ -74,12 +106,8 @@ class SimulationLog:
 
     @property
     def measured_readings(self):
-        """(T, 7) the readings the controller used (read-out, or filtered readings + noise)."""
-        ci = self.signals["controller_input"]
-        y = ci[:, :7]
-        if self.info.get("noise_added_in_controller"):
-            y = y + ci[:, 7:14] * self.info["sensors"].noise_rms
-        return y
+        """(T, S) the readings the controller used (noise, quantization and range included)."""
+        return self.signals["measurements"].data
 
     @property
     def measured_error(self):
@@ -87,11 +115,34 @@ class SimulationLog:
         return self.controller_reference - self.measured_readings @ self.info["blocks"].T_y.T
 
 
+def _groups(raw, info):
+    """Named signal groups from the raw logs (sizes and names from build_closed_loop's info)."""
+    out = {}
+
+    def cut(data, names, groups):
+        i = 0
+        for group, n in groups:
+            out[group] = NamedSignals(tuple(names[i:i + n]), data[:, i:i + n])
+            i += n
+
+    pg = info["plant_groups"]
+    cut(raw["plant"], info["log_names"]["plant"], [(g, len(v)) for g, v in pg.items()])
+    n_s, n_c = len(pg["sensor_readings"]), info["blocks"].n_c
+    cut(raw["controller_input"], info["log_names"]["controller_input"],
+        [("measurements", n_s), ("reference", n_c), ("feedforward", n_c)])
+    names = info["log_names"]["actuator"]
+    n_f = info["blocks"].n_f
+    if info["linear"]:
+        cut(raw["actuator"], names, [("forces", n_f)])
+    else:
+        n_p = (len(names) - n_f) // 3
+        cut(raw["actuator"], names, [("forces", n_f), ("currents", n_p), ("voltages", n_p), ("saturated", n_p)])
+    return out
+
+
 def _initialize(context, info, scenario):
     """Start at the closed-loop equilibrium of the initial setpoint (levitating, statically deformed),
     plus the scenario's optional plant-state offset."""
-    from .diagram import feedforward
-
     blocks, profile = info["blocks"], info["profile"]
     x_p, x_a, x_c = blocks.equilibrium(profile.position[0], feedforward(blocks, profile)[0])
     if scenario.initial_offset:
@@ -99,75 +150,99 @@ def _initialize(context, info, scenario):
         x_p = x_p.copy()
         x_p[:len(off)] += off
     info["plant"].GetMyMutableContextFromRoot(context).SetDiscreteState(x_p)
-    info["controller"].GetMyMutableContextFromRoot(context).SetDiscreteState(x_c)
-    act = info["actuators"]
-    act_ctx = act.GetMyMutableContextFromRoot(context)
+    i = 0
+    for c in info["controllers"]:  # one fused LinearSystem, or one per channel (states in channel order)
+        ctx = c.GetMyMutableContextFromRoot(context)
+        n = ctx.get_discrete_state_vector().size()
+        ctx.SetDiscreteState(x_c[i:i + n])
+        i += n
+    motion = blocks.plant.plant.C_arrays @ x_p
+    for hold in info["motion_holds"]:
+        hold.GetMyMutableContextFromRoot(context).SetDiscreteState(motion)
+    acts = info["actuators"]
     if scenario.actuators == "linear":
-        act_ctx.SetDiscreteState(x_a)
-    else:  # D = 0 with one sample of delay; commutated at the initial array positions
-        act.set_steady_state(act_ctx, blocks.actuator_bank()[2] @ x_a, blocks.plant.plant.C_arrays @ x_p)
+        acts["actuators"].GetMyMutableContextFromRoot(context).SetDiscreteState(x_a)
+        return
+    forces = blocks.actuator_bank()[2] @ x_a  # D = 0 with one sample of delay
+    for name in ("chain", "pa12"):  # commutated at the initial array positions
+        if name in acts:
+            acts[name].set_steady_state(acts[name].GetMyMutableContextFromRoot(context), forces, motion)
 
 
-def run(design, hardware, scenario=Scenario(), blocks=None, progress=None):
-    """Simulate; returns a SimulationLog (signals sampled every controller period)."""
+def _divergence(eta, reference, blocks):
+    """(channel, value, limit, unit) of the first channel beyond its DIVERGENCE_LIMITS, or None."""
+    cp = blocks.plant.plant
+    lim = DIVERGENCE_LIMITS
+    for k in range(6):
+        unit, key = ("m", "translation") if k < 3 else ("rad", "rotation")
+        err = abs(eta[k] - reference[k])
+        if not np.isfinite(err) or err > lim[key]:
+            return cp.coordinates[k], err, lim[key], unit
+    deflection = np.abs(cp.S_eta[:, 6:] @ eta[6:])
+    j = int(np.argmax(deflection))
+    if not np.isfinite(deflection[j]) or deflection[j] > lim["deflection"]:
+        return f"flexible deflection at sensor {cp.sensor_names[j]}", deflection[j], lim["deflection"], "m"
+    return None
+
+
+def run(design, hardware, scenario: Scenario, blocks, progress=None) -> SimulationLog:
+    """Simulate the tuned `blocks` (control.loops.LoopBlocks); returns a SimulationLog (signals sampled
+    every controller period)."""
     diagram, logs, info = build_closed_loop(design, hardware, scenario, blocks)
-    blocks = info["blocks"]
     sim = Simulator(diagram)
     context = sim.get_mutable_context()
     _initialize(context, info, scenario)
     plant_state = info["plant"].GetMyContextFromRoot(context).get_discrete_state_vector()
     ne = blocks.plant.plant.n_eta
-    limit2 = DIVERGENCE_LIMIT**2 * ne
     ok = EventStatus.Succeeded()
     plant_sys = info["plant"]
 
     def monitor(root_context):
-        x = plant_state.value()[:ne]
-        v = x.dot(x)
-        if v < limit2:  # also False for NaN
+        v = np.abs(plant_state.value()[:ne]).max()
+        if v < BLOW_UP:  # also False for NaN
             return ok
         return EventStatus.ReachedTermination(plant_sys, "diverged")
 
     sim.set_monitor(monitor)
     sim.Initialize()
+    profile = info["profile"]
     t0 = time.perf_counter()
-    chunk = max(scenario.duration / 10, 0.05)
     t = 0.0
-    status = None
     while t < scenario.duration - 1e-12:
-        t = min(t + chunk, scenario.duration)
+        t = min(t + CHECK_PERIOD, scenario.duration)
         status = sim.AdvanceTo(t)
-        if status.reason() == SimulatorStatus.ReturnReason.kReachedTerminationCondition:
-            eta = plant_state.value()[:ne]
-            k = int(np.argmax(np.abs(eta)))
-            name = blocks.channels[k] if k < blocks.n_c else f"q{k - 5} (uncontrolled)"
+        stopped = status.reason() == SimulatorStatus.ReturnReason.kReachedTerminationCondition
+        now = status.return_time() if stopped else t
+        k = min(int(round(now / blocks.dt)), len(profile.position) - 1)
+        ref = np.zeros(6)
+        ref[:min(6, blocks.n_c)] = profile.position[k, :6]
+        bad = _divergence(plant_state.value()[:ne], ref, blocks)
+        if bad is None and stopped:
+            bad = ("modal coordinates", float(np.abs(plant_state.value()[:ne]).max()), BLOW_UP, "(m, rad or modal)")
+        if bad is not None:
+            name, value, limit, unit = bad
             raise SimulationError(
-                f"{scenario.name} on {design.name}: unstable at t = {status.return_time():.4f} s, channel "
-                f"'{name}' left the +-{DIVERGENCE_LIMIT * 1e3:g} mm/mrad envelope "
-                f"(|coordinate| = {abs(eta[k]):.3g}); no results written")
+                f"{scenario.name} on {design.name}: unstable at t = {now:.4f} s: '{name}' is {value:.3g} {unit} "
+                f"from its setpoint (limit {limit:g} {unit}); no results written")
         if progress:
             progress(t, scenario.duration)
     wall = time.perf_counter() - t0
-    signals = {}
+    raw = {}
     times = None
     for name, sink in logs.items():
         log = sink.FindLog(sim.get_context())
-        signals[name] = log.data().T.copy()
+        raw[name] = log.data().T.copy()
         times = log.sample_times().copy()
-    for name, arr in signals.items():
+    for name, arr in raw.items():
         if not np.all(np.isfinite(arr)):
             raise SimulationError(f"{scenario.name} on {design.name}: non-finite values in '{name}'")
-    return SimulationLog(design.path, scenario.name, blocks.channels, times, signals, wall,
-                         {"profile": info["profile"], "blocks": blocks, "sensors": info["sensors"],
-                          "noise_added_in_controller": info["noise_added_in_controller"]})
+    return SimulationLog(design.path, scenario.name, blocks.channels, times, _groups(raw, info), wall,
+                         {"profile": profile, "blocks": blocks, "sensors": info["sensors"], "diagram": diagram})
 
 
 # ----------------------------------------------------------------------------------------------
 # servo metrics
 # ----------------------------------------------------------------------------------------------
-PHASES = [f"array{a}_{p}" for a in range(1, 5) for p in "ABC"]
-
-
 def moving_stats(e, n):
     """Moving average and moving standard deviation of e (T, k) over windows of n samples (centred,
     'valid' part): the lithography MA / MSD metrics (e.g. Butler 2011, Fig. 4)."""
@@ -218,14 +293,15 @@ def servo_metrics(log, settings):
                        "ma_max": {c: float(np.abs(ma[:, k]).max()) for k, c in enumerate(ch)},
                        "msd_max": {c: float(msd[:, k].max()) for k, c in enumerate(ch)}}
     out["peak_force_n"] = float(np.abs(log.forces).max())
-    if "actuator" in log.signals:
-        tel = log.signals["actuator"]
-        cur, volt, sat = tel[:, 8:20], tel[:, 20:32], tel[:, 32:] > 0.5
-        out["peak_current_a"] = float(np.abs(cur).max())
-        out["peak_voltage_v"] = float(np.abs(volt).max())
+    if "currents" in log.signals:
+        cur, volt = log.signals["currents"], log.signals["voltages"]
+        sat = log.signals["saturated"]
+        out["peak_current_a"] = float(np.abs(cur.data).max())
+        out["peak_voltage_v"] = float(np.abs(volt.data).max())
+        flags = sat.data > 0.5
         out["saturation_events"] = [
-            {"phase": PHASES[p], "first_s": float(t[np.argmax(sat[:, p])]), "periods": int(sat[:, p].sum())}
-            for p in range(12) if sat[:, p].any()]
+            {"phase": name.removesuffix(".saturated"), "first_s": float(t[np.argmax(flags[:, p])]),
+             "periods": int(flags[:, p].sum())} for p, name in enumerate(sat.names) if flags[:, p].any()]
     ne = blocks.plant.plant.n_eta
     q = log.modal[:, 6:ne]
     S = blocks.plant.plant.S_eta[:, 6:]
@@ -235,33 +311,38 @@ def servo_metrics(log, settings):
         out["peak_controlled_mode_deflection_m"] = float(np.abs(q[:, :nc_flex] @ S[:, :nc_flex].T).max())
     out["peak_uncontrolled_mode_deflection_m"] = float(np.abs(q[:, nc_flex:] @ S[:, nc_flex:].T).max())
     sensors = log.info["sensors"]
-    bad = sensors.out_of_range(log.signals["plant"][:, :7])
-    out["sensor_out_of_range"] = [{"sensor": SENSOR_NAMES[i], "first_s": float(t[np.argmax(bad[:, i])])}
-                                  for i in range(7) if bad[:, i].any()]
+    bad = sensors.out_of_range(log.signals["sensor_readings"].data)
+    out["sensor_out_of_range"] = [{"sensor": name, "first_s": float(t[np.argmax(bad[:, i])])}
+                                  for i, name in enumerate(sensors.names) if bad[:, i].any()]
     return out
 
 
 def save_run(log, metrics, out_dir, tag):
-    """Write OUT/TAG.npz (all signals, modal coordinates for playback), TAG.csv (time, reference and
-    true error per channel, the eight forces) and TAG_metrics.json, atomically; returns the paths."""
-    import json
+    """Write OUT/TAG.npz (every signal group with its names, modal coordinates for playback), TAG.csv
+    (time, reference and true error per channel, the force channels; named columns) and
+    TAG_metrics.json, atomically; returns the paths."""
     from pathlib import Path
 
-    from .io import atomic_write, write_text
+    from .io import write_npz, write_text
+    from .present import json_text
 
     out = Path(out_dir)
     npz = out / f"{tag}.npz"
-    data = {f"signal_{k}": v for k, v in log.signals.items()}
+    data = {}
+    for group, sig in log.signals.items():
+        data[f"signal_{group}"] = sig.data
+        data[f"names_{group}"] = np.array(sig.names)
     data.update(t=log.t, q=log.modal[:, :log.info["blocks"].plant.plant.n_eta], channels=np.array(log.channels),
                 design=np.array(str(Path(log.design).resolve())), scenario=np.array(log.scenario),
-                metrics=np.array(json.dumps(metrics, default=float)))
-    atomic_write(npz, lambda tmp: np.savez_compressed(tmp, **data))
+                metrics=np.array(json_text(metrics)))
+    write_npz(npz, compressed=True, **data)
+    forces = log.signals["forces"]
     header = (["t_s"] + [f"ref_{c}" for c in log.channels] + [f"error_{c}" for c in log.channels]
-              + [f"{f}_N" for f in FORCE_CHANNELS])
-    table = np.column_stack([log.t, log.reference, log.tracking_error, log.forces])
+              + [f"{f}_N" for f in forces.names])
+    table = np.column_stack([log.t, log.reference, log.tracking_error, forces.data])
     lines = [",".join(header)] + [",".join(f"{v:.9g}" for v in row) for row in table]
     write_text(out / f"{tag}.csv", "\n".join(lines) + "\n")
-    write_text(out / f"{tag}_metrics.json", json.dumps(metrics, indent=2, default=float) + "\n")
+    write_text(out / f"{tag}_metrics.json", json_text(metrics))
     return npz, out / f"{tag}.csv", out / f"{tag}_metrics.json"
 
 
@@ -272,49 +353,53 @@ def load_log(path):
     try:
         with np.load(path, allow_pickle=False) as z:
             return str(z["design"]), z["t"], z["q"]
-    except (OSError, KeyError, ValueError) as exc:
-        raise ModelError(path, "<file>", str(path), f"not a stage-sim simulation log (.npz from save_run): {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - any unreadable file (truncated zip, wrong content) is bad input
+        raise ModelError(path, "<file>", str(path),
+                         f"not a stage-sim simulation log (.npz from save_run): {type(exc).__name__}: {exc}") from None
 
 
 def plot_data(log, name):
     """The arrays viz.figures.plot_run needs from a log."""
     blocks = log.info["blocks"]
     q = log.modal[:, 6:blocks.plant.plant.n_eta]
-    tel = log.signals.get("actuator")
+    cur = log.signals.get("currents")
     return {"name": name, "t": log.t, "reference": log.reference, "error": log.tracking_error,
-            "channels": log.channels, "currents": None if tel is None else tel[:, 8:20],
+            "channels": log.channels, "currents": None if cur is None else cur.data,
             "deflection": q @ blocks.plant.plant.S_eta[:, 6:].T}
 
 
-def run_scenario(settings, design_paths, hardware, out_dir, progress=None, tuned=None):
-    """Run a scenario settings file on each design; save npz/CSV/metrics/PNG; returns {name: metrics}.
-    `tuned` maps design paths to already tuned LoopBlocks (under `hardware`)."""
+def scenario_from_settings(settings, blocks, structure="blocks", disturbance=None) -> Scenario:
+    """The Scenario of a settings file (scenarios/*.toml) for tuned blocks."""
+    from .setpoints import profile_from_settings
+
+    profile = profile_from_settings(settings, blocks.channels, blocks.dt)
+    return Scenario(settings.name, settings.duration, profile, settings.actuators, settings.noise,
+                    settings.quantization, settings.seed, structure=structure, disturbance=disturbance)
+
+
+def run_scenario(settings, evaluations, hardware, out_dir, progress=None, structure="blocks"):
+    """Run a scenario settings file on each evaluated design (pipeline.Evaluation, distinct names); save
+    npz/CSV/metrics per design and one PNG; returns {name: metrics}."""
     from pathlib import Path
 
-    from .config import load_design
-    from .control.loops import loop_blocks
-    from .diagram import Scenario
-    from .setpoints import profile_from_settings
     from .viz.figures import plot_run
 
+    names = [ev.design.name for ev in evaluations]
+    if len(set(names)) != len(names):
+        from .errors import ModelError
+
+        raise ModelError(evaluations[0].design.path, "name", names, "designs run together need distinct names "
+                         "(their output files are named by them)")
     results, curves = {}, []
-    for path in design_paths:
-        design = load_design(path)
-        blocks = (tuned or {}).get(path)
-        if blocks is None:
-            if progress:
-                progress(f"[{settings.name}] {design.name}: tuning the loops ...")
-            blocks = loop_blocks(design, hardware)
-        profile = profile_from_settings(settings, blocks.channels, blocks.dt)
-        scenario = Scenario(settings.name, settings.duration, profile, settings.actuators, settings.noise,
-                            settings.quantization, settings.seed)
+    for ev in evaluations:
+        design, blocks = ev.design, ev.blocks
+        scenario = scenario_from_settings(settings, blocks, structure)
         if progress:
             progress(f"[{settings.name}] {design.name}: simulating {settings.duration:.3f} s at "
                      f"{1 / blocks.dt:.0f} Hz ({settings.actuators} actuators) ...")
-        log = run(design, hardware, scenario, blocks=blocks)
+        log = run(design, hardware, scenario, blocks)
         metrics = servo_metrics(log, settings)
-        tag = f"{settings.name}_{design.name}"
-        save_run(log, metrics, out_dir, tag)
+        save_run(log, metrics, out_dir, f"{settings.name}_{design.name}")
         results[design.name] = metrics
         curves.append(plot_data(log, design.name))
     plot_run(Path(out_dir) / f"{settings.name}.png", curves, f"{settings.name}: " + " vs ".join(results))

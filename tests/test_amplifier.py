@@ -68,7 +68,7 @@ def test_linear_step_is_first_order(loop):
     the PI zero cancels the coil pole; the discrete state space (A, B, C, D) gives the same sequence."""
     w = loop.kp / loop.inductance
     i, x = np.zeros(12), np.zeros(12)
-    a, b, c, d = closed_loop_ss(loop)
+    a, b, c, d = closed_loop_ss(loop, 12)
     assert a.shape == (24, 24) and not d.any()
     state = np.zeros(24)
     for k in range(1, 8):

@@ -54,8 +54,7 @@ def test_missing_key(tmp_path):
 
 
 def test_unknown_key(tmp_path):
-    text = BASE_TEXT.replace("[geometry]  # theta_p (m), README \"Stage model\"\n",
-                             "[geometry]\nrib_heigth = 0.02\n")
+    text = BASE_TEXT.replace("[geometry]\n", "[geometry]\nrib_heigth = 0.02\n")
     assert_error(tmp_path, text, "geometry.rib_heigth", "0.02", "unknown key")
 
 
@@ -64,8 +63,8 @@ def test_unknown_key(tmp_path):
     ("base_thickness", "base_thickness = 0.5e-3", "0.0005", "allowed range [0.000635"),
     ("rib_width", "rib_width = 0.8e-3", "0.0008", "allowed range [0.001"),
     ("diagonal_width", "diagonal_width = 0.0", "0.0", "allowed range [0.001"),
-    ("rib_height", "rib_height = \"tall\"", "tall", "expected a finite number"),
-    ("size", "size = 0.0  # m", "0.0", "allowed range (0"),
+    ("rib_height", "rib_height = \"tall\"", "tall", "expected a number"),
+    ("size", "size = 0.0", "0.0", "allowed range (0"),
 ])
 def test_bad_geometry_values(tmp_path, key, line, value, allowed):
     assert_error(tmp_path, replace(key, line), key, value, allowed)
@@ -83,17 +82,61 @@ def test_rib_does_not_fit(tmp_path):
 
 def test_magnets_do_not_fit(tmp_path):
     text = replace("length", "length = 0.16").replace("width = 0.06985", "width = 0.16")
-    assert_error(tmp_path, text, "magnets.length", "0.16", "must fit")
+    assert_error(tmp_path, text, "arrays[0].center", "0.115075", "must lie on the 0.3 m stage")
 
 
-def test_sensor_outside_stage(tmp_path):
-    text = replace("inductive_xy", "inductive_xy = [0.2, 0.0]")
-    assert_error(tmp_path, text, "sensors.inductive_xy[0]", "0.2", "allowed range [-0.15, 0.15]")
+def test_sensor_off_the_surface(tmp_path):
+    text = BASE_TEXT.replace("position = [0.141, 0.07615, 0.0]", "position = [0.141, 0.07615, 0.002]")
+    assert_error(tmp_path, text, "sensors[0].position", "0.002", "must lie on the stage surface")
 
 
 def test_sensor_on_magnet(tmp_path):
-    text = replace("inductive_xy", "inductive_xy = [0.12, 0.12]")
-    assert_error(tmp_path, text, "sensors.inductive_xy", "0.12", "magnet array")
+    from stage_sim.config import load_hardware
+    from stage_sim.instruments import sensor_types
+
+    text = BASE_TEXT.replace("position = [0.141, 0.07615, 0.0]", "position = [0.12, 0.12, 0.0]")
+    design = load_design(write(tmp_path, text))
+    with pytest.raises(ModelError, match=r"sensors\[0\].position.*magnet array"):
+        sensor_types(design, load_hardware())
+
+
+def test_unknown_sensor_type(tmp_path):
+    from stage_sim.config import load_hardware
+    from stage_sim.instruments import sensor_types
+
+    text = BASE_TEXT.replace('type = "laser"', 'type = "sonar"', 1)
+    design = load_design(write(tmp_path, text))
+    with pytest.raises(ModelError, match=r"sensors\[4\].type.*'sonar'.*capacitive"):
+        sensor_types(design, load_hardware())
+
+
+def test_duplicate_sensor_names(tmp_path):
+    assert_error(tmp_path, BASE_TEXT.replace('name = "z2"', 'name = "z1"'), "sensors", "z1", "distinct")
+
+
+def test_placement_names_a_sensor(tmp_path):
+    text = BASE_TEXT.replace('sensors = ["z1", "z2", "z3", "z4"]', 'sensors = ["z1", "z9"]')
+    assert_error(tmp_path, text, "placement.sensors[1]", "z9", "one of the sensors")
+
+
+def test_optimization_bounds_and_frozen(tmp_path):
+    text = BASE_TEXT.replace("frozen = []", 'frozen = ["diagonal_height"]\nbounds = { base_thickness = [0.7e-3, 2e-3] }')
+    d = load_design(write(tmp_path, text))
+    b = d.parameter_bounds()
+    assert b["base_thickness"] == (0.7e-3, 2e-3)
+    assert b["diagonal_height"] == (d.geometry.diagonal_height,) * 2
+    assert b["rib_width"] == (1e-3, 8e-3)  # the family's declared limits
+    bad = BASE_TEXT.replace("frozen = []", "bounds = { base_thickness = [0.1e-3, 2e-3] }")
+    assert_error(tmp_path, bad, "optimization.bounds.base_thickness", "0.0001", "the family's limits")
+    own = BASE_TEXT.replace("frozen = []", "bounds = { base_thickness = [1e-3, 2e-3] }")
+    assert_error(tmp_path, own, "geometry.base_thickness", "0.000737157", "outside its own optimization bounds")
+    unknown = BASE_TEXT.replace("frozen = []", 'frozen = ["rib_count"]')
+    assert_error(tmp_path, unknown, "optimization.frozen[0]", "rib_count", "one of")
+
+
+def test_bad_name_is_refused(tmp_path):
+    text = BASE_TEXT.replace('name = "proposed"', 'name = "../../escape"')
+    assert_error(tmp_path, text, "name", "../../escape", "letters, digits")
 
 
 def test_omega_order(tmp_path):

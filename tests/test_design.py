@@ -3,10 +3,11 @@
 import numpy as np
 import pytest
 
-from stage_sim.config import Geometry
+from stage_sim.layouts import CrossDiagonalGeometry as Geometry
 from stage_sim.design.geometry_opt import Problem, optimize_geometry
-from stage_sim.design.placement import (gramian, objective, observability, optimize_actuators, optimize_sensors,
-                                        sensor_domain)
+from stage_sim.design.placement import (gramian, group_signs, objective, observability, optimize_actuators,
+                                        optimize_sensors, sensor_domain, sensor_points)
+from stage_sim.instruments import footprints
 
 
 @pytest.fixture(scope="module")
@@ -79,14 +80,17 @@ def test_sensor_placement_beats_grid_search(proposed_design, proposed_modes):
     d = proposed_design
     r = optimize_sensors(proposed_modes, d)
     zeta, n = d.control.damping_ratio, d.control.n_modes
+    signs, dirs = group_signs(d), np.tile([0.0, 0.0, 1.0], (4, 1))
     best = -np.inf
     for x0, x1, y0, y1 in sensor_domain(d):
         for x in np.linspace(x0, x1, 12):
             for y in np.linspace(y0, y1, 12):
-                best = max(best, objective(observability(proposed_modes, n, (x, y), zeta), 1))
+                best = max(best, objective(observability(proposed_modes, n, sensor_points(signs, (x, y)), dirs, zeta), 1))
     assert r.objective >= best - 1e-9 * abs(best)
-    inner = d.magnets.inner_edge(d.layout.size)
+    inner = np.abs(footprints(d)).min()
     assert not (r.xy[0] > inner and r.xy[1] > inner)  # never on a magnet array
+    moved = {s.name: s.position for s in r.design.sensors}
+    assert moved["z3"] == pytest.approx((-r.xy[0], -r.xy[1], 0.0))  # the group keeps its quadrants
 
 
 def test_actuator_placement_eq2(proposed_design, proposed_modes):

@@ -25,7 +25,7 @@ def test_linear_diagram_is_the_analyzed_loop(proposed_design, hardware, proposed
     offset = np.zeros(10)
     offset[[0, 2, 4, 6]] = [2e-6, -3e-6, 1e-5, 1e-6]  # x, z, theta_y, q1 away from the set point
     sc = Scenario(name="equivalence", duration=0.01, actuators="linear", noise=False, initial_offset=tuple(offset))
-    log = run(proposed_design, hardware, sc, blocks=b)
+    log = run(proposed_design, hardware, sc, b)
     r0 = np.zeros(b.n_c)
     ff0 = feedforward(b, log.info["profile"])[0]
     x = np.concatenate(b.equilibrium(r0, ff0))
@@ -39,27 +39,82 @@ def test_linear_diagram_is_the_analyzed_loop(proposed_design, hardware, proposed
         x = A @ x + c
     ys = np.array(ys)
     scale = np.abs(ys).max(axis=0) + 1e-30
-    assert np.max(np.abs(ys - log.signals["plant"]) / scale) < 1e-9
+    logged = np.hstack([log[g].data for g in ("sensor_readings", "array_motion", "modal_coordinates")])
+    assert np.max(np.abs(ys - logged) / scale) < 1e-9
 
 
 def test_linear_hold_settles_from_offset(proposed_design, hardware, proposed_blocks):
     """A 1 um z offset is removed: after 0.2 s the z error is below 1 % of it (sensor-point offset)."""
     sc = Scenario(name="hold", duration=0.2, actuators="linear", noise=False, initial_offset=(0, 0, 1e-6))
-    log = run(proposed_design, hardware, sc, blocks=proposed_blocks)
+    log = run(proposed_design, hardware, sc, proposed_blocks)
     e = log.measured_error
     assert np.abs(e[:20, 2]).max() > 0.5e-6  # seen once the sensor filters respond (~30 us)
     assert np.abs(e[-200:, :]).max() < 1e-8
 
 
-def test_compiled_readout_equals_sensor_model(hardware):
+def test_compiled_readout_equals_sensor_model(proposed_design, hardware):
     """kernels.readout == sensors.SensorModel.read(y + sigma w), in range and clipped at both ends."""
     from stage_sim.sensors import sensor_model
     from stage_sim.systems.kernels import readout
 
-    m = sensor_model(hardware)
+    m = sensor_model(proposed_design, hardware)
+    n = len(m.names)
     rng = np.random.default_rng(5)
-    w = rng.standard_normal(7)
-    for y in (rng.normal(0, 1e-5, 7), np.r_[np.full(4, 5e-3), np.full(3, -0.1)]):
-        out = np.empty(7)
-        readout(y, np.r_[w, np.zeros(14)], m.noise_rms, m.low, m.high, m.resolution, out)
+    w = rng.standard_normal(n)
+    for y in (rng.normal(0, 1e-5, n), np.where(m.high < 0.01, 5e-3, -0.1)):
+        out = np.empty(n)
+        readout(y, w, m.noise_rms, m.low, m.high, m.resolution, out)
         np.testing.assert_array_equal(out, m.read(y + m.noise_rms * w))
+
+
+@pytest.mark.parametrize("actuators", ["nonlinear", "linear"])
+def test_structured_diagram_equals_fused_fast_path(proposed_design, hardware, proposed_blocks, actuators):
+    """The paper's Fig. 3 as named systems (T_y, C_x ... C_q1, T_u, commutation, pa12, halbach) gives every
+    logged signal of the fused fast path to round-off: 1e-9 of each group's peak over 30 ms from an
+    offset state, noise and quantization off (quantization would amplify round-off into level flips)."""
+    offset = np.zeros(10)
+    offset[[0, 2, 4, 6]] = [2e-6, -3e-6, 1e-5, 1e-6]
+    logs = {st: run(proposed_design, hardware, Scenario("eq", 0.03, actuators=actuators, noise=False, quantization=False,
+                                                      initial_offset=tuple(offset), structure=st), proposed_blocks)
+            for st in ("blocks", "fused")}
+    for group, sig in logs["fused"].signals.items():
+        other = logs["blocks"][group]
+        assert other.names == sig.names
+        scale = np.abs(sig.data).max() + 1e-30
+        assert np.abs(other.data - sig.data).max() < 1e-9 * scale, group
+
+
+def test_structured_diagram_has_the_named_blocks_of_fig3(proposed_design, hardware, proposed_blocks):
+    """Every block of Fig. 3 is a named subsystem with named ports; the Graphviz picture renders."""
+    from stage_sim.diagram import build_closed_loop, diagram_svg
+
+    diagram, _, _ = build_closed_loop(proposed_design, hardware, Scenario("fig3", 0.001), proposed_blocks)
+    names = {s.get_name() for s in diagram.GetSystems()}
+    expected = {"setpoints", "modal_plant", "sensors", "T_y", "error", "feedforward_sum", "T_u", "commutation",
+                "pa12", "motion_hold", "halbach"} | {f"C_{c}" for c in proposed_blocks.channels}
+    assert expected <= names, expected - names
+    pa12 = diagram.GetSubsystemByName("pa12")
+    assert pa12.GetOutputPort("currents").size() == 12 and pa12.GetInputPort("current_command").size() == 12
+    assert diagram.GetSubsystemByName("modal_plant").GetOutputPort("sensor_readings").size() == proposed_blocks.n_s
+    svg = diagram_svg(diagram)
+    assert svg.lstrip().startswith("<?xml") and "C_q1" in svg and "pa12" in svg
+
+
+def test_disturbance_force_enters_the_plant(proposed_design, hardware, proposed_blocks):
+    """A constant 1 N vertical disturbance on array_1 (linear loop, noise off) moves z by a transient and
+    is then rejected by the integral action: the logged forces are the actuators' (without it), and the
+    actuators end up pushing back by the rigid-body share that cancels it (sum of vertical forces
+    drops by 1 N)."""
+    idx = proposed_blocks.force_names.index("array_1.vertical")
+
+    def push(t):
+        f = np.zeros(proposed_blocks.n_f)
+        f[idx] = 1.0 if t >= 0.01 else 0.0
+        return f
+
+    sc = Scenario("push", 0.4, actuators="linear", noise=False, disturbance=push)
+    log = run(proposed_design, hardware, sc, proposed_blocks)
+    vertical = log["forces"][[n for n in proposed_blocks.force_names if n.endswith(".vertical")]].sum(axis=1)
+    assert vertical[-1] == pytest.approx(vertical[0] - 1.0, abs=2e-3)
+    z = log["modal_coordinates"]["z"]
+    assert np.abs(z).max() > 1e-8 and abs(z[-1]) < 0.02 * np.abs(z).max()

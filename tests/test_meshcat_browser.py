@@ -1,5 +1,5 @@
 """Meshcat playback: deformed-vertex math, ports, playback loop, and a real headless-Chromium check
-of the live page and of the exported offline HTML (DESIGN.md "Browser checks")."""
+of the live page and of the exported offline HTML (no sandbox, no GPU, no background networking)."""
 import subprocess
 from pathlib import Path
 
@@ -187,7 +187,7 @@ def chromium():
 
 def screenshot(chromium, url, png, tmp_path, budget_ms=8000):
     """Start headless Chromium taking a screenshot of `url` after `budget_ms` of virtual time
-    (flags of DESIGN.md "Browser checks")."""
+    (flags for headless Chromium on a closed network)."""
     profile = tmp_path / f"profile-{png.stem}"
     cmd = [str(chromium), "--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
            "--enable-unsafe-swiftshader", "--disable-background-networking", "--disable-component-update",

@@ -28,28 +28,80 @@ snap = 2.0e7
 """
 
 
+def _script(name, *args, tmp_path):
+    return subprocess.run([sys.executable, str(ROOT / "scenarios" / name), *args, "--out", str(tmp_path / "out")],
+                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
+
+
 def test_step_script_runs_and_saves(tmp_path):
-    """scenarios/step_move.py with a short settings file: exits 0, writes npz/CSV/JSON/PNG, and the
-    20 um z move settles (true error below the band) with no saturation."""
+    """scenarios/step_move.py (an API example) with a short settings file: exits 0, writes npz/CSV/JSON/PNG
+    with named columns, and the 20 um z move settles (true error below the band) with no saturation."""
     settings = tmp_path / "short.toml"
     settings.write_text(SHORT_STEP)
-    out = tmp_path / "out"
-    run = subprocess.run([sys.executable, str(ROOT / "scenarios" / "step_move.py"), str(settings),
-                          "--design", str(ROOT / "models" / "stage_proposed.toml"), "--out", str(out), "--json"],
-                         capture_output=True, text=True, timeout=600, cwd=ROOT)
+    run = _script("step_move.py", "--settings", str(settings), "--design", str(ROOT / "models" / "stage_proposed.toml"),
+                  tmp_path=tmp_path)
     assert run.returncode == 0, run.stderr[-3000:]
-    metrics = json.loads(run.stdout)["proposed"]
+    out = tmp_path / "out"
     for suffix in (".npz", ".csv", "_metrics.json"):
         assert (out / f"short_step_proposed{suffix}").is_file()
     assert (out / "short_step.png").is_file()
+    metrics = json.loads((out / "short_step_proposed_metrics.json").read_text())
     z = metrics["channels"]["z"]
     assert z["settling_time"] < 0.03 and z["peak_error"] < 5e-6
     assert metrics["saturation_events"] == [] and metrics["sensor_out_of_range"] == []
+    assert "array_1.vertical_N" in (out / "short_step_proposed.csv").read_text().splitlines()[0]
     from stage_sim.simulate import load_log
 
     design, t, q = load_log(out / "short_step_proposed.npz")
     assert design.endswith("stage_proposed.toml") and q.shape == (len(t), 26)
     assert abs(q[-1, 2] - 20e-6) < 2e-6  # the centre of mass moved up by the step
+    with np.load(out / "short_step_proposed.npz") as z:
+        assert "array_2.phase_B.current" in list(z["names_currents"])
+
+
+def test_scan_and_custom_scripts_run(tmp_path):
+    """The other two API examples run as a user would start them (short scan; setpoint + disturbance)."""
+    settings = tmp_path / "scan.toml"
+    settings.write_text((ROOT / "scenarios" / "scan_move.toml").read_text()
+                        .replace("duration = 0.20", "duration = 0.06").replace("constant_time = 0.10", "constant_time = 0.01"))
+    run = _script("scan_move.py", "--settings", str(settings), "--design", str(ROOT / "models" / "stage_proposed.toml"),
+                  tmp_path=tmp_path)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "max MSD" in run.stdout
+    run = _script("custom_setpoint_disturbance.py", tmp_path=tmp_path)
+    assert run.returncode == 0, run.stderr[-3000:]
+    peaks = [float(line.split("peak")[1].split("nm")[0]) for line in run.stdout.splitlines() if "z error" in line]
+    assert peaks[1] > 2 * peaks[0]  # the 0.5 N pulse is seen in z ...
+    assert peaks[2] < peaks[1]  # ... and rejected
+
+
+def test_capacitive_sensor_kind_end_to_end(tmp_path, capsys):
+    """A sensor kind added as one class (instruments.CapacitiveSensor) plus one hardware entry, used by a
+    design file (tests/data/stage_capacitive.toml) through `loops` and `simulate`. Same stage, so the
+    laser-only channels (x, y, theta_z) keep their bandwidths (1 %); the channels the z probes see (z,
+    theta_x, theta_y, q1) gain bandwidth, the probes' 10 kHz lagging less than the inductive 5 kHz; a short
+    step runs with the capacitive read-out (+-0.5 mm range, 10 nm resolution)."""
+    from stage_sim.cli import main
+
+    design = ROOT / "tests" / "data" / "stage_capacitive.toml"
+    assert main(["loops", str(design), "--json"]) == 0
+    cap = json.loads(capsys.readouterr().out)[0]
+    assert main(["loops", str(ROOT / "models" / "stage_proposed.toml"), "--json"]) == 0
+    ind = json.loads(capsys.readouterr().out)[0]
+    for a, b in zip(cap["channels"], ind["channels"]):
+        assert a["ms"] <= 2.0 + 1e-6
+        if a["channel"] in ("x", "y", "theta_z"):
+            assert a["bandwidth_hz"] == pytest.approx(b["bandwidth_hz"], rel=0.01), a["channel"]
+        else:
+            assert a["bandwidth_hz"] > 1.02 * b["bandwidth_hz"], a["channel"]
+    settings = tmp_path / "short.toml"
+    settings.write_text(SHORT_STEP)
+    assert main(["simulate", str(settings), "--design", str(design), "--out", str(tmp_path), "--json"]) == 0
+    metrics = json.loads(capsys.readouterr().out)["capacitive"]
+    assert metrics["channels"]["z"]["peak_error"] < 5e-6 and metrics["sensor_out_of_range"] == []
+    with np.load(tmp_path / "short_step_capacitive.npz") as z:
+        readings = z["signal_measurements"][:, list(z["names_measurements"]).index("z1")]
+    assert np.all(np.abs(readings / 10e-9 - np.round(readings / 10e-9)) < 1e-6)  # quantized to 10 nm
 
 
 def test_moving_statistics():
@@ -63,7 +115,7 @@ def test_moving_statistics():
     np.testing.assert_allclose(msd[:, 1], 1.0)
 
 
-def test_unstable_run_stops_with_channel_and_time(tmp_path, proposed_design):
+def test_unstable_run_stops_with_channel_and_time(tmp_path, proposed_design, proposed_modes):
     """A deliberately destabilized loop (z controller gain x 30) stops early with SimulationError naming
     the channel and the time; nothing is written."""
     import dataclasses
@@ -75,12 +127,12 @@ def test_unstable_run_stops_with_channel_and_time(tmp_path, proposed_design):
     from stage_sim.simulate import run
 
     hw = load_hardware()
-    b = loop_blocks(proposed_design, hw)
+    b = loop_blocks(proposed_design, hw, proposed_modes)
     pids = list(b.controllers)
     pids[2] = dataclasses.replace(pids[2], kp=30 * pids[2].kp)
-    bad = loop_blocks(proposed_design, hw, controllers=pids)
-    with pytest.raises(SimulationError, match=r"unstable at t = 0\.\d+ s, channel 'z'"):
-        run(proposed_design, hw, Scenario("hold", 0.2, actuators="linear", initial_offset=(0, 0, 1e-7)), blocks=bad)
+    bad = loop_blocks(proposed_design, hw, proposed_modes, controllers=pids)
+    with pytest.raises(SimulationError, match=r"unstable at t = 0\.\d+ s: 'z' is .* m from its setpoint \(limit 0\.005 m\)"):
+        run(proposed_design, hw, Scenario("hold", 0.2, actuators="linear", initial_offset=(0, 0, 1e-7)), bad)
 
 
 def test_bad_scenario_file(tmp_path):

@@ -20,7 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from stage_sim import magnetics as mg
-from stage_sim.config import GRAVITY, MODELS_DIR, load_design, load_hardware
+from stage_sim.config import GRAVITY, load_design, load_hardware
+from stage_sim.paths import MODELS_DIR
+from stage_sim.pipeline import acceleration_capability
 from stage_sim.errors import ModelError
 from stage_sim.geometry import build_stage
 from stage_sim.viz.figures import _pyplot, save
@@ -45,12 +47,13 @@ def sweep(hardware, designs, thicknesses):
                "peak_force_n": peak,
                "force_per_sqrt_w": 1.0 / float(np.sqrt(mg.steady_power(motor, [1.0, 0.0])[1])),
                "designs": {}}
-        for name, _, mass in designs:
-            hover = mass * GRAVITY / 4
-            thrust = float(mg.peak_force(motor, amp, vertical=hover))
-            row["designs"][name] = {"mass_kg": mass, "peak_thrust_hovering_n": thrust,
-                                    "acceleration_m_s2": 2 * thrust / mass,
-                                    "hover_power_w": 4 * float(mg.steady_power(motor, [0.0, hover])[1])}
+        for name, design, mass in designs:
+            n_arrays = len(design.arrays)
+            hover = mass * GRAVITY / n_arrays
+            cap = acceleration_capability(design, dataclasses.replace(hardware, coils=coils), mass)
+            row["designs"][name] = {"mass_kg": mass, "peak_thrust_hovering_n": cap["peak_thrust_per_array_n"],
+                                    "acceleration_m_s2": cap["acceleration_x_m_s2"],
+                                    "hover_power_w": n_arrays * float(mg.steady_power(motor, [0.0, hover])[1])}
         rows.append(row)
     return rows
 

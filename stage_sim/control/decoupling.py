@@ -1,5 +1,5 @@
-"""Measurement decoupling T_y (7 readings -> controlled coordinates) and actuation recoupling T_u
-(channel efforts -> 8 forces), from the sensor/actuator geometry and the controlled mode's shape.
+"""Measurement decoupling T_y (sensor readings -> controlled coordinates) and actuation recoupling T_u
+(channel efforts -> force channels), from the sensor/actuator geometry and the controlled modes' shapes.
 
 With S_c the readings per unit controlled coordinate and B_c the generalized forces per unit channel
 force on those coordinates (plant.ModalPlant.S_eta, B_eta restricted to the controlled set):
@@ -7,26 +7,54 @@ force on those coordinates (plant.ModalPlant.S_eta, B_eta restricted to the cont
     T_u = B_c^+ (minimum-norm forces),                      B_c T_u = I.
 Each decoupled channel k then sees 1/(M_kk s^2) (rigid) or 1/(s^2 + 2 zeta w_1 s + w_1^2) (q1), plus the
 spill-over of the uncontrolled modes that the SISO view ignores (paper sec. 2C, Fig. 3).
+A sensor or actuator layout that cannot see or push every controlled coordinate is refused
+(`check_rank`): the error names the channel and the sensors (or force channels) involved.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from ..plant import CHANNELS
+from ..errors import ModelError
+from ..plant import coordinate_names
+
+CONDITION_LIMIT = 1e6  # largest admissible condition number of S_c and B_c (relative scaling included)
 
 
-def controlled_indices(design):
+def controlled_indices(design) -> np.ndarray:
     """Indices into eta of the controlled coordinates: the six rigid ones, then q1..qn."""
     return np.arange(6 + design.control.controlled_modes)
 
 
-def channel_names(design):
-    return CHANNELS[: 6 + design.control.controlled_modes]
+def channel_names(design) -> tuple[str, ...]:
+    return coordinate_names(design.control.controlled_modes)
 
 
-def decoupling(plant, design):
+def check_rank(matrix, channels, names, what, design) -> None:
+    """ModelError if the columns of `matrix` (one per channel, after scaling each to unit norm) are
+    rank deficient or worse conditioned than CONDITION_LIMIT; names the worst-determined channel."""
+    norms = np.linalg.norm(matrix, axis=0)
+    for k, n in enumerate(norms):
+        if n == 0.0:
+            raise ModelError(design.path, "sensors" if what == "sensors" else "arrays", channels[k],
+                             f"channel '{channels[k]}' is not {'seen by any of the sensors' if what == 'sensors' else 'driven by any force channel'} "
+                             f"{list(names)}")
+    scaled = matrix / norms
+    _, s, vt = np.linalg.svd(scaled, full_matrices=False)
+    if s[-1] < s[0] / CONDITION_LIMIT:
+        k = int(np.argmax(np.abs(vt[-1])))
+        used = [names[i] for i in np.flatnonzero(np.abs(matrix[:, k]) > 1e-12 * norms[k])]
+        raise ModelError(design.path, "sensors" if what == "sensors" else "arrays", channels[k],
+                         f"the {what} {list(names)} cannot separate channel '{channels[k]}' from the others "
+                         f"(condition number {s[0] / max(s[-1], 1e-300):.3g} > {CONDITION_LIMIT:g}; it is "
+                         f"seen through {used}): move or add {what}")
+
+
+def decoupling(plant, design) -> tuple[np.ndarray, np.ndarray]:
     """(T_y, T_u) for the design's controlled channels."""
     idx = controlled_indices(design)
     S_c = plant.S_eta[:, idx]
     B_c = plant.B_eta[idx, :]
+    channels = channel_names(design)
+    check_rank(S_c, channels, plant.sensor_names, "sensors", design)
+    check_rank(B_c.T, channels, plant.force_names, "force channels", design)
     return np.linalg.pinv(S_c), np.linalg.pinv(B_c)

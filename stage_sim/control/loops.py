@@ -14,28 +14,28 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import block_diag
 
+from ..amplifier import current_loop, pipeline_ss
+from ..errors import ModelError
+from ..magnetics import build_motor
 from ..plant import build_plant, discretize, zoh
 from .decoupling import channel_names, decoupling
+from .frequency import bandwidth, frequency_grid, margins, ss_response
 from .siso import PID, digital_response, discrete_state_space
+from .tuning import tune_all
 
 
 def actuator_pipeline(design, hardware):
     """(A, B, C, D) of one force channel's actuator pipeline in its linear regime (amplifier.pipeline_ss):
-    hardware.sampling.delay_samples of computation delay (1: DESIGN.md; 0: the paper's sampling-only
+    hardware.sampling.delay_samples of computation delay (1: the hardware's real-time target; 0: the paper's sampling-only
     analysis), then the PA12 current loop of the design's motor, the period-average current held;
     commutation and the fundamental Halbach force map compose to the identity, so forces follow force
     commands through the same dynamics as the currents."""
-    from ..amplifier import current_loop, pipeline_ss
-    from ..magnetics import build_motor
-
     motor = build_motor(design, hardware)
     loop = current_loop(motor.resistance, motor.inductance, hardware.amplifier, hardware.sampling.period)
     delay = hardware.sampling.delay_samples
     if delay not in (0, 1):
-        from ..errors import ModelError
-
         raise ModelError(hardware.path, "sampling.delay_samples", delay, "0 (analysis and linear "
-                         "simulation only) or 1 (DESIGN.md default)")
+                         "simulation only) or 1 (one sample of computation delay)")
     return pipeline_ss(loop, 1, delay)
 
 
@@ -45,8 +45,8 @@ class LoopBlocks:
     hardware: object
     dt: float
     plant: object  # plant.DiscretePlant
-    T_y: np.ndarray  # (n_c, 7)
-    T_u: np.ndarray  # (8, n_c)
+    T_y: np.ndarray  # (n_c, S) decoupling of the S sensor readings
+    T_u: np.ndarray  # (F, n_c) recoupling onto the F force channels
     channels: tuple
     controllers: tuple  # PID per channel
     actuator: tuple  # (A, B, C, D) of one channel's pipeline
@@ -59,24 +59,28 @@ class LoopBlocks:
     @property
     def sensor_names(self) -> tuple:
         """Names of the sensor readings, in the order of T_y's columns."""
-        from ..plant import SENSOR_NAMES
-
-        return SENSOR_NAMES
+        return self.plant.plant.sensor_names
 
     @property
     def force_names(self) -> tuple:
         """Names of the force channels, in the order of T_u's rows."""
-        from ..plant import FORCE_CHANNELS
+        return self.plant.plant.force_names
 
-        return FORCE_CHANNELS
+    @property
+    def n_s(self) -> int:
+        return len(self.sensor_names)
+
+    @property
+    def n_f(self) -> int:
+        return len(self.force_names)
 
     def controller_bank(self):
         """Block-diagonal discrete (A, B, C, D) of the SISO controllers."""
         parts = [discrete_state_space(c, self.dt) for c in self.controllers]
-        return tuple(block_diag(*[p[i] for p in parts]) for i in range(4))
+        return tuple(block_diag(*mats) for mats in zip(*parts))
 
     def actuator_bank(self):
-        return tuple(block_diag(*[m] * 8) for m in self.actuator)
+        return tuple(block_diag(*[m] * self.n_f) for m in self.actuator)
 
     def closed_loop_matrix(self):
         """A_cl of x = [plant, actuators, controllers] with zero references (MIMO, all coupling)."""
@@ -87,8 +91,9 @@ class LoopBlocks:
         E = -self.T_y @ Cs  # e = E x_p
         npl, na, nc = p.Ad.shape[0], Aa.shape[0], Ac.shape[0]
         # u = T_u (Cc x_c + Dc E x_p); F = Ca x_a + Da u
-        U = np.hstack([self.T_u @ Dc @ E, np.zeros((8, na)), self.T_u @ Cc])
-        Fm = np.hstack([np.zeros((8, npl)), Ca, np.zeros((8, nc))]) + Da @ U
+        nf = self.n_f
+        U = np.hstack([self.T_u @ Dc @ E, np.zeros((nf, na)), self.T_u @ Cc])
+        Fm = np.hstack([np.zeros((nf, npl)), Ca, np.zeros((nf, nc))]) + Da @ U
         A = np.zeros((npl + na + nc,) * 2)
         A[:npl] = p.Bd @ Fm
         A[:npl, :npl] += p.Ad
@@ -112,7 +117,7 @@ class LoopBlocks:
         the stage levitating at rest, statically deformed by the forces that carry it."""
         A = self.closed_loop_matrix()
         x = np.linalg.solve(np.eye(A.shape[0]) - A, self.closed_loop_input(r, ff))
-        npl, na = self.plant.Ad.shape[0], 8 * self.actuator[0].shape[0]
+        npl, na = self.plant.Ad.shape[0], self.n_f * self.actuator[0].shape[0]
         return x[:npl], x[npl:npl + na], x[npl + na:]
 
     def channel_plant(self, k, tol=1e-9):
@@ -133,7 +138,7 @@ class LoopBlocks:
         if k < 6:
             keep[k] = True
         modes = np.flatnonzero(keep)
-        idx = np.concatenate([modes, ne + modes, 2 * ne + np.arange(7)])
+        idx = np.concatenate([modes, ne + modes, 2 * ne + np.arange(self.n_s)])
         Ad, Bd = zoh(cp.A[np.ix_(idx, idx)], cp.B[idx] @ self.T_u[:, [k]], self.dt)
         Aa, Ba, Ca, Da = self.actuator
         npl, na = len(idx), Aa.shape[0]
@@ -166,32 +171,9 @@ class LoopBlocks:
         return G * h[:, None, None]
 
 
-def ss_response(ss, omega, dt):
-    """Frequency response of a SISO discrete (A, B, C, D) at z = e^{jwT}."""
-    A, B, C, D = ss
-    z = np.exp(1j * np.asarray(omega) * dt)
-    n = A.shape[0]
-    X = np.linalg.solve(z[:, None, None] * np.eye(n) - A, np.broadcast_to(B, (len(z), n, 1)))
-    return (C @ X)[:, 0, 0] + D[0, 0]
-
-
-def frequency_grid(blocks, n=1500):
-    """Log grid to Nyquist, densified around every flexible resonance (peaks are 2 zeta w wide)."""
-    nyq = np.pi / blocks.dt
-    w = np.geomspace(2 * np.pi * 0.5, 0.999 * nyq, n)
-    zeta = blocks.plant.plant.damping_ratio
-    extra = [wr * (1 + zeta * f) for wr in blocks.plant.plant.omegas if wr < nyq
-             for f in (-3, -2, -1, -0.5, 0, 0.5, 1, 2, 3)]
-    return np.unique(np.concatenate([w, np.clip(extra, w[0], w[-1])]))
-
-
-def loop_blocks(design, hardware, model=None, controllers=None):
-    """Build the loop; controllers=None tunes every channel (control.tuning, paper eq. 8)."""
-    from ..fem import modal_analysis
-    from ..geometry import build_stage
-
-    if model is None:
-        model = modal_analysis(build_stage(design), max(design.control.n_modes, 20))
+def loop_blocks(design, hardware, model, controllers=None) -> LoopBlocks:
+    """Build the loop on a modal model (plant.ModalSource); controllers=None tunes every channel
+    (control.tuning, paper eq. 8). pipeline.evaluate builds the model and calls this."""
     dt = 1.0 / hardware.sampling.frequency
     plant = discretize(build_plant(model, design, hardware), dt)
     T_y, T_u = decoupling(plant.plant, design)
@@ -200,58 +182,8 @@ def loop_blocks(design, hardware, model=None, controllers=None):
                         tuple(PID(1.0, 2 * np.pi * 10.0) for _ in names), actuator_pipeline(design, hardware))
     if controllers is not None:
         return LoopBlocks(**{**blocks.__dict__, "controllers": tuple(controllers)})
-    from .tuning import tune_all
-
     pids, reports = tune_all(blocks, design.control.max_sensitivity)
     return LoopBlocks(**{**blocks.__dict__, "controllers": tuple(pids), "tuning": tuple(reports)})
-
-
-# ----------------------------------------------------------------------------------------------
-# margins
-# ----------------------------------------------------------------------------------------------
-def margins(omega, L):
-    """Robustness figures of a loop gain L(e^{jwT}) on a grid omega (rad/s).
-
-    Ms = max |1/(1 + L)|; phase margin at each 0 dB crossover (the smallest is reported); gain margins
-    at the phase crossovers (Im L = 0, Re L < 0): the upper margin is the smallest gain increase that
-    reaches -1 (from crossings with |L| < 1), the lower margin the largest decrease (from crossings with
-    |L| > 1, conditionally stable loops such as PID on a double integrator); as ratios.
-    """
-    mag = np.abs(L)
-    ms = float(np.abs(1.0 / (1.0 + L)).max())
-    crossovers, pms = [], []
-    for i in np.flatnonzero(np.diff(np.sign(mag - 1.0)) != 0):
-        t = -np.log(mag[i]) / (np.log(mag[i + 1]) - np.log(mag[i]))
-        crossovers.append(float(omega[i] * (omega[i + 1] / omega[i]) ** t))
-        Lc = L[i] * (L[i + 1] / L[i]) ** t
-        pms.append(float(np.degrees(np.pi - abs(np.angle(Lc)))))
-    upper, lower = np.inf, 0.0
-    im = L.imag
-    for i in np.flatnonzero(np.sign(im[:-1]) != np.sign(im[1:])):
-        t = im[i] / (im[i] - im[i + 1])
-        re = L[i].real + t * (L[i + 1].real - L[i].real)
-        if re < 0:
-            g = 1.0 / abs(re)
-            if g > 1:
-                upper = min(upper, g)
-            else:
-                lower = max(lower, g)
-    return {"ms": ms, "crossovers": crossovers, "phase_margin_deg": min(pms, default=np.inf),
-            "gain_margin": float(upper), "lower_gain_margin": float(lower)}
-
-
-def bandwidth(omega, L, omega_bw):
-    """Control bandwidth (rad/s): the highest downward 0 dB crossover of |L| within [w_bw/4, 4 w_bw]
-    (the PID's crossover; the integrator region below and resonance peaks far above are not it)."""
-    mag = np.abs(L)
-    down = np.flatnonzero((mag[:-1] >= 1.0) & (mag[1:] < 1.0))
-    best = 0.0
-    for i in down:
-        t = -np.log(mag[i]) / (np.log(mag[i + 1]) - np.log(mag[i]))
-        wc = omega[i] * (omega[i + 1] / omega[i]) ** t
-        if omega_bw / 4 <= wc <= 4 * omega_bw:
-            best = max(best, wc)
-    return float(best)
 
 
 def loop_gains(blocks, omega=None):
@@ -291,15 +223,16 @@ def loop_table(design, hardware, blocks=None):
 
 
 def export_loops(path, blocks):
-    """NPZ with every channel's SISO plant and controller (discrete A, B, C, D; dt), plus T_y, T_u and the
-    MIMO closed-loop matrix, so another tool (python-control, MATLAB) can recompute the margins."""
-    from ..io import atomic_write
-    from .siso import discrete_state_space
+    """NPZ with every channel's SISO plant and controller (discrete A, B, C, D; dt), plus T_y, T_u (with
+    their row and column names) and the MIMO closed-loop matrix, so another tool (python-control, MATLAB)
+    can recompute the margins."""
+    from ..io import write_npz
 
     data = {"dt": blocks.dt, "channels": np.array(blocks.channels), "T_y": blocks.T_y, "T_u": blocks.T_u,
+            "sensors": np.array(blocks.sensor_names), "force_channels": np.array(blocks.force_names),
             "closed_loop_A": blocks.closed_loop_matrix()}
     for k, name in enumerate(blocks.channels):
         for tag, ss in (("plant", blocks.channel_plant(k)), ("controller", discrete_state_space(blocks.controllers[k], blocks.dt))):
             for m, mat in zip("ABCD", ss):
                 data[f"{name}_{tag}_{m}"] = mat
-    atomic_write(path, lambda tmp: np.savez(tmp, **data))
+    write_npz(path, **data)

@@ -5,8 +5,8 @@ For a target w_bw the Table 1 rules fix w_i, w_d, w_lp and z_lp; K_p = g / |P_kk
 g = 1 putting the 0 dB crossover at w_bw (Butler 2011). Both w_bw and g are searched (a log grid, then two
 zoomed grids): with sampling and delay the best crossover lies somewhat below w_bw, where the low-pass
 lags less (measured on the default hardware: ~85 Hz at g ~0.7 against ~46 Hz at g = 1, both Ms <= 2).
-The bandwidth is the loop's 0 dB crossover near w_bw (loops.bandwidth). Sensitivity peaks are evaluated on
-loops.frequency_grid (densified at every resonance), including sampling, the computation delay and the
+The bandwidth is the loop's 0 dB crossover near w_bw (frequency.bandwidth). Sensitivity peaks are evaluated on
+frequency.frequency_grid (densified at every resonance), including sampling, the computation delay and the
 sensor and current-loop bandwidths; stability is checked from the SISO closed-loop eigenvalues (a peak
 bound alone does not imply stability).
 """
@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import ModelError
+from .frequency import bandwidth, frequency_grid
 from .siso import PID, discrete_state_space, unit_gain_response
 
 GAIN_FACTORS = np.geomspace(0.4, 1.6, 25)
@@ -34,8 +36,6 @@ def siso_closed_loop_radius(plant_ss, pid, dt):
 
 def tune_channel(blocks, k, ms_max, omega):
     """Tuned PID for channel k (None if nothing is feasible) and a small report."""
-    from .loops import bandwidth
-
     dt = blocks.dt
     plant_ss = blocks.channel_plant(k)
     P = blocks.channel_response(k, omega)
@@ -77,9 +77,6 @@ def tune_channel(blocks, k, ms_max, omega):
 
 def tune_all(blocks, ms_max):
     """Tune every channel of a LoopBlocks (with placeholder controllers); returns (pids, reports)."""
-    from ..errors import ModelError
-    from .loops import frequency_grid
-
     omega = frequency_grid(blocks)
     pids, reports = [], []
     for k in range(blocks.n_c):

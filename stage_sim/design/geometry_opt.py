@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..config import DIAGONAL_HEIGHT_MARGIN, GEOMETRY_BOUNDS, GEOMETRY_KEYS, Geometry
 from ..fem.assembly import Assembler, stage_sections
 from ..fem.modal import nested_dissection, node_adjacency, solve_modes
 from ..fem.shell import element_matrices
@@ -77,7 +76,7 @@ class Problem:
 
     # ------------------------------------------------------------------------------------------
     def design_at(self, theta):
-        return self.design.with_geometry(Geometry.from_vector(theta))
+        return self.design.with_geometry(type(self.design.geometry).from_vector(theta))
 
     def _matrices(self, theta):
         d = self.design_at(theta)
@@ -130,8 +129,9 @@ class Problem:
         idx = np.concatenate([ev.controlled, ev.uncontrolled[:N_UNCONTROLLED]])
         phi = ev.shapes[:, idx]
         lam = ev.omegas[idx] ** 2
-        dm, dlam = np.zeros(5), np.zeros((len(idx), 5))
-        for j in range(5):
+        n_p = len(theta)
+        dm, dlam = np.zeros(n_p), np.zeros((len(idx), n_p))
+        for j in range(n_p):
             h = step * max(abs(theta[j]), 1e-3)
             tp, tm = np.array(theta, float), np.array(theta, float)
             tp[j] += h
@@ -177,28 +177,55 @@ def optimize_geometry(design, n_controlled, omega_low, omega_high, algorithm="LN
 
     problem = Problem(design, n_controlled, omega_low, omega_high, n_modes=n_modes, progress=progress)
     use_grad = algorithm.startswith("LD_")
-    # variables normalized to [0, 1]: u_j = (theta_j - lo_j) / span_j, so that COBYLA's trust region and
-    # SLSQP's steps treat a 0.6 mm base and a 60 mm rib height alike; the diagonal height is the fraction
-    # u_3 of its admissible range [0, rib_height - margin], which keeps every iterate meshable (COBYLA
-    # may step outside general constraints, never outside bounds).
-    lo = np.array([GEOMETRY_BOUNDS[k][0] for k in GEOMETRY_KEYS])
-    span = np.array([GEOMETRY_BOUNDS[k][1] for k in GEOMETRY_KEYS]) - lo
+    # Free variables normalized to [0, 1]: u_j = (theta_j - lo_j) / span_j over the design's own bounds
+    # (Design.parameter_bounds; frozen parameters are left out), so that COBYLA's trust region and SLSQP's
+    # steps treat a 0.6 mm base and a 60 mm rib height alike. A parameter the family bounds by another
+    # (Geometry.DEPENDENT: the diagonal height below the rib height minus a margin) is the fraction u_j
+    # of its admissible range, which keeps every iterate meshable (COBYLA may step outside general
+    # constraints, never outside bounds).
+    names = design.geometry.names()
+    bounds = design.parameter_bounds()
+    lo_all = np.array([bounds[k][0] for k in names])
+    span_all = np.array([bounds[k][1] for k in names]) - lo_all
+    free = np.flatnonzero(span_all > 0)
+    dependent = {names.index(k): (names.index(parent), margin)
+                 for k, (parent, margin) in getattr(type(design.geometry), "DEPENDENT", {}).items()}
+    start = design.geometry.vector() if x0 is None else np.asarray(x0, float)
+
+    def upper(j, t):
+        if j in dependent:
+            parent, margin = dependent[j]
+            return min(lo_all[j] + span_all[j], t[parent] - margin)
+        return lo_all[j] + span_all[j]
 
     def theta_of(u):
-        t = lo + span * u
-        t[3] = u[3] * (t[1] - DIAGONAL_HEIGHT_MARGIN)
+        t = start.copy()
+        t[free] = lo_all[free] + span_all[free] * u
+        for j, (parent, _) in dependent.items():
+            if span_all[j] > 0:
+                t[j] = lo_all[j] + u[list(free).index(j)] * (upper(j, t) - lo_all[j])
         return t
 
     def jacobian(u):
-        """d theta / d u (5 x 5)."""
-        J = np.diag(span)
-        J[3, 3] = lo[1] + span[1] * u[1] - DIAGONAL_HEIGHT_MARGIN
-        J[3, 1] = u[3] * span[1]
+        """d theta / d u (n_params x n_free)."""
+        J = np.zeros((len(names), len(free)))
+        J[free, np.arange(len(free))] = span_all[free]
+        t = theta_of(u)
+        for j, (parent, margin) in dependent.items():
+            if span_all[j] > 0:
+                c = list(free).index(j)
+                J[j] = 0.0
+                J[j, c] = upper(j, t) - lo_all[j]
+                if parent in free and t[parent] - margin < lo_all[j] + span_all[j]:
+                    J[j, list(free).index(parent)] = u[c] * span_all[parent]
         return J
 
-    start = design.geometry.vector() if x0 is None else np.asarray(x0)
-    u_start = np.clip((start - lo) / span, 0.0, 1.0)
-    u_start[3] = np.clip(start[3] / (start[1] - DIAGONAL_HEIGHT_MARGIN), 0.0, 1.0)
+    u_start = np.clip((start[free] - lo_all[free]) / span_all[free], 0.0, 1.0)
+    for j in dependent:
+        if span_all[j] > 0:
+            room = upper(j, start) - lo_all[j]
+            u_start[list(free).index(j)] = np.clip((start[j] - lo_all[j]) / room, 0.0, 1.0) if room > 0 else 0.0
+    n_free = len(free)
 
     def split(x):
         if x.dtype == object:
@@ -210,7 +237,7 @@ def optimize_geometry(design, n_controlled, omega_low, omega_high, algorithm="LN
         ev = problem.evaluate(theta_of(xv))
         if dx is None:
             return ev.mass
-        g = problem.gradients(theta_of(xv), ev)[0] @ jacobian(xv) if use_grad else np.zeros(5)
+        g = problem.gradients(theta_of(xv), ev)[0] @ jacobian(xv) if use_grad else np.zeros(n_free)
         return AutoDiffXd(ev.mass, g @ dx)
 
     def constraints(x):
@@ -219,7 +246,7 @@ def optimize_geometry(design, n_controlled, omega_low, omega_high, algorithm="LN
         g = problem.constraint_values(ev)
         if dx is None:
             return g
-        J = problem.gradients(theta_of(xv), ev)[1] @ jacobian(xv) if use_grad else np.zeros((len(g), 5))
+        J = problem.gradients(theta_of(xv), ev)[1] @ jacobian(xv) if use_grad else np.zeros((len(g), n_free))
         return InitializeAutoDiff(g, J @ dx).ravel()
 
     if use_grad:  # one sensitivity pass per theta serves cost and constraints
@@ -235,8 +262,8 @@ def optimize_geometry(design, n_controlled, omega_low, omega_high, algorithm="LN
         problem.gradients = cached_gradients
 
     prog = MathematicalProgram()
-    x = prog.NewContinuousVariables(5, "u")
-    prog.AddBoundingBoxConstraint(np.zeros(5), np.ones(5), x)
+    x = prog.NewContinuousVariables(n_free, "u")
+    prog.AddBoundingBoxConstraint(np.zeros(n_free), np.ones(n_free), x)
     prog.AddCost(cost, vars=x)
     prog.AddConstraint(constraints, lb=np.full(problem.n_constraints(), -np.inf),
                        ub=np.zeros(problem.n_constraints()), vars=x)

@@ -33,24 +33,50 @@ def objective(W, n_controlled, gamma=GAMMA):
     return np.sum(W[..., :n_controlled], axis=-1) - gamma * np.sum(W[..., n_controlled:], axis=-1)
 
 
-def sensor_points(xy):
-    """(4, 3) inductive sensor points for theta_s = (x_s, y_s), ordered like the arrays (plant.py)."""
-    from ..plant import ARRAY_SIGNS
+def group_signs(design) -> np.ndarray:
+    """(G, 2) quadrant signs of the placement group's sensors (kept by the placement)."""
+    by = {s.name: s for s in design.sensors}
+    signs = np.array([np.sign(by[n].position[:2]) for n in design.placement.sensors])
+    return np.where(signs == 0, 1.0, signs)
 
-    x, y = xy
-    return np.array([[sx * x, sy * y, 0.0] for sx, sy in ARRAY_SIGNS])
+
+def sensor_points(signs, xy) -> np.ndarray:
+    """(G, 3) points of the placement group for theta_s = (x_s, y_s) on the bottom face."""
+    pts = np.zeros((len(signs), 3))
+    pts[:, :2] = signs * np.asarray(xy, float)
+    return pts
 
 
-def observability(model, n_modes, xy, zeta):
-    """W_oi (n_modes,) of the flexible modes seen by the four z sensors at theta_s = xy (eq. 5)."""
-    phi = model.shape_at(sensor_points(xy))[:, 2, 6:6 + n_modes]  # z displacement per unit q_i
+def observability(model, n_modes, points, directions, zeta):
+    """W_oi (n_modes,) of the flexible modes seen by sensors at `points` along `directions` (eq. 5)."""
+    phi = np.einsum("pd,pdn->pn", directions, model.shape_at(points)[:, :, 6:6 + n_modes])
     return gramian(phi, model.omegas[:n_modes], zeta)
+
+
+def _subtract(rect, box):
+    """Parts of rectangle (x0, x1, y0, y1) outside box (same form), as a list of rectangles."""
+    x0, x1, y0, y1 = rect
+    b0, b1, c0, c1 = box
+    if b0 >= x1 or b1 <= x0 or c0 >= y1 or c1 <= y0:
+        return [rect]
+    out = []
+    if x0 < b0:
+        out.append((x0, b0, y0, y1))
+    if b1 < x1:
+        out.append((b1, x1, y0, y1))
+    lo, hi = max(x0, b0), min(x1, b1)
+    if y0 < c0:
+        out.append((lo, hi, y0, c0))
+    if c1 < y1:
+        out.append((lo, hi, c1, y1))
+    return out
 
 
 def sensor_domain(design):
     """D_s as a list of rectangles (x0, x1, y0, y1) in the first quadrant (see module docstring)."""
+    from ..instruments import footprints
+
     half = design.layout.size / 2
-    inner = design.magnets.inner_edge(design.layout.size)
     w = design.geometry.rib_width
     cuts = sorted({0.0, *design.layout.rib_lines, half})
     band = w / 2 + SENSOR_SPOT
@@ -59,23 +85,17 @@ def sensor_domain(design):
         lo, hi = a + band, (b - band if b < half else half - EDGE_MARGIN - SENSOR_SPOT)
         if hi > lo:
             spans.append((lo, hi))
-    rects = []
-    for x0, x1 in spans:
-        for y0, y1 in spans:
-            # remove the magnet footprint [inner, half]^2 (+ spot): keep the parts outside it
-            m = inner - SENSOR_SPOT
-            if x1 <= m or y1 <= m:
-                rects.append((x0, x1, y0, y1))
-            else:
-                if x0 < m:
-                    rects.append((x0, m, y0, y1))
-                if y0 < m:
-                    rects.append((max(x0, m), x1, y0, m))
-    return rects
+    rects = [(x0, x1, y0, y1) for x0, x1 in spans for y0, y1 in spans]
+    for lo, hi in np.abs(footprints(design)):  # every magnet footprint folded into the first quadrant
+        box = (min(lo[0], hi[0]) - SENSOR_SPOT, max(lo[0], hi[0]) + SENSOR_SPOT,
+               min(lo[1], hi[1]) - SENSOR_SPOT, max(lo[1], hi[1]) + SENSOR_SPOT)
+        rects = [part for r in rects for part in _subtract(r, box)]
+    return [r for r in rects if r[1] - r[0] > 1e-6 and r[3] - r[2] > 1e-6]
 
 
 @dataclass
 class PlacementResult:
+    design: object  # the design with the placement group moved to (+-x_s, +-y_s)
     xy: tuple
     objective: float
     W: np.ndarray  # gramians of the flexible modes at the optimum
@@ -126,14 +146,20 @@ def optimize_sensors(model, design, n_modes=None, gamma=GAMMA):
     n = n_modes or min(design.control.n_modes, model.n_modes)
     zeta = design.control.damping_ratio
     nc = design.control.controlled_modes
+    signs = group_signs(design)
+    by = {s.name: s for s in design.sensors}
+    dirs = np.array([by[name].unit_direction for name in design.placement.sensors])
 
     def value(xy):
-        return float(objective(observability(model, n, xy, zeta), nc, gamma))
+        return float(objective(observability(model, n, sensor_points(signs, xy), dirs, zeta), nc, gamma))
 
     rects = sensor_domain(design)
     (J, xy, rect), count = optimize_points(value, rects)
-    W = observability(model, n, xy, zeta)
-    return PlacementResult(xy, J, W, rect, count, f"best of {len(rects)} rectangles of D_s, {count} evaluations")
+    W = observability(model, n, sensor_points(signs, xy), dirs, zeta)
+    moved = design.with_sensor_positions(dict(zip(design.placement.sensors, sensor_points(signs, xy))))
+    return PlacementResult(moved, xy, J, W, rect, count,
+                           f"x_s, y_s = {xy[0] * 1e3:.1f}, {xy[1] * 1e3:.1f} mm, best of {len(rects)} rectangles "
+                           f"of D_s, {count} evaluations")
 
 
 def optimize_actuators(model, design, candidate_rects, force_directions, n_modes=None, gamma=GAMMA):
@@ -144,11 +170,10 @@ def optimize_actuators(model, design, candidate_rects, force_directions, n_modes
     nc = design.control.controlled_modes
 
     def value(xy):
-        pts = sensor_points(xy)
-        pts[:, 2] = 0.0
+        pts = sensor_points(np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]), xy)
         phi = model.shape_at(pts)[:, :, 6:6 + n]  # (4, 3, n)
         b = np.einsum("pdn,dk->pkn", phi, force_directions).reshape(-1, n)  # phi^T B_a per point/direction
         return float(objective(gramian(b, model.omegas[:n], zeta), nc, gamma))
 
     (J, xy, rect), count = optimize_points(value, candidate_rects)
-    return PlacementResult(xy, J, None, rect, count, f"{count} evaluations")
+    return PlacementResult(design, xy, J, None, rect, count, f"{count} evaluations")

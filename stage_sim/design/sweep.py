@@ -10,39 +10,24 @@ Points run in parallel processes; results go to CSV and a PNG.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import io
 
 import numpy as np
 
 from ..config import load_design, load_hardware
 from ..io import process_pool, write_text
+from ..pipeline import evaluate
+from ..plant import RIGID_CHANNELS
 
 FIELDS = ["family", "bound_hz", "feasible", "mass_kg", "f1_hz", "f2_hz", "acceleration_m_s2",
           "z_bandwidth_hz", "min_rigid_bandwidth_hz", "z_bandwidth_paper_timing_hz",
           "min_rigid_bandwidth_paper_timing_hz", "fe_solves", "message"]
 
 
-def paper_timing(hardware):
-    """Sampling-only loop timing, as the paper's loop analysis evidently assumed (120 Hz at Ms 1.92 is
-    out of reach of Table 1's controller with a one-sample computation delay): no computation delay and
-    current loops and sensors ten times faster than models/hardware.toml."""
-    return dataclasses.replace(
-        hardware,
-        sampling=dataclasses.replace(hardware.sampling, delay_samples=0),
-        amplifier=dataclasses.replace(hardware.amplifier,
-                                      current_loop_bandwidth=10 * hardware.amplifier.current_loop_bandwidth),
-        inductive=dataclasses.replace(hardware.inductive, bandwidth=10 * hardware.inductive.bandwidth),
-        laser=dataclasses.replace(hardware.laser, bandwidth=10 * hardware.laser.bandwidth))
-
-
-def bandwidths(design, model, hardware):
-    """(z bandwidth, lowest rigid-channel bandwidth) in Hz of the tuned loops."""
-    from ..control.loops import loop_blocks, loop_table
-
-    t = loop_table(design, hardware, loop_blocks(design, hardware, model))
-    bw = {r["channel"]: r["bandwidth_hz"] for r in t["channels"]}
-    return bw["z"], min(bw[c] for c in ("x", "y", "z", "theta_x", "theta_y", "theta_z"))
+def _bandwidths(row):
+    """(z bandwidth, lowest rigid-channel bandwidth) in Hz of a pipeline row's channels."""
+    bw = row["bandwidth_hz"]
+    return bw["z"], min(bw[c] for c in RIGID_CHANNELS)
 
 
 def run_point(args):
@@ -56,34 +41,21 @@ def run_point(args):
 
 
 def _run_point(args):
-    from ..fem import modal_analysis
-    from ..geometry import build_stage
-    from ..magnetics import build_motor, peak_force
     from .geometry_opt import optimize_geometry
-    from .placement import optimize_sensors
 
     family, path, hardware_path, bound_hz, algorithm, max_eval = args
     design = load_design(path)
     hardware = load_hardware(hardware_path)
     n = 1 if family == "controlled" else 0
-    omega_low = design.control.omega_low
-    r = optimize_geometry(design, n, omega_low, 2 * np.pi * bound_hz, algorithm=algorithm, max_eval=max_eval)
+    r = optimize_geometry(design, n, design.control.omega_low, 2 * np.pi * bound_hz, algorithm=algorithm,
+                          max_eval=max_eval)
+    design = design.with_geometry(type(design.geometry).from_vector(r.theta)).with_control(controlled_modes=n)
+    ev = evaluate(design, hardware, place=True, sampling_only=True, cache=False)
     row = {"family": family, "bound_hz": bound_hz, "feasible": r.feasible, "fe_solves": r.fe_solves,
-           "message": r.message}
-    design = design.with_geometry(type(design.geometry).from_vector(r.theta))
-    stage = build_stage(design)
-    model = modal_analysis(stage, max(design.control.n_modes, 20), cache=False)
-    if n:
-        design = design.with_sensors(optimize_sensors(model, design).xy)
-    if n != design.control.controlled_modes:
-        design = dataclasses.replace(design, control=dataclasses.replace(design.control, controlled_modes=n))
-    motor = build_motor(design, hardware)
-    thrust = float(peak_force(motor, hardware.amplifier, vertical=stage.mass * 9.81 / 4))
-    row.update(mass_kg=stage.mass, f1_hz=float(model.frequencies_hz[0]), f2_hz=float(model.frequencies_hz[1]),
-               acceleration_m_s2=2 * thrust / stage.mass)
-    row["z_bandwidth_hz"], row["min_rigid_bandwidth_hz"] = bandwidths(design, model, hardware)
-    row["z_bandwidth_paper_timing_hz"], row["min_rigid_bandwidth_paper_timing_hz"] = bandwidths(
-        design, model, paper_timing(hardware))
+           "message": r.message, "mass_kg": ev.row["mass_kg"], "f1_hz": ev.row["f1_hz"], "f2_hz": ev.row["f2_hz"],
+           "acceleration_m_s2": ev.row["acceleration_x_m_s2"]}
+    row["z_bandwidth_hz"], row["min_rigid_bandwidth_hz"] = _bandwidths(ev.row)
+    row["z_bandwidth_paper_timing_hz"], row["min_rigid_bandwidth_paper_timing_hz"] = _bandwidths(ev.row["sampling_only"])
     return row
 
 

@@ -1,6 +1,6 @@
 """Drake adapters for the planar-motor actuators: commutation, PA12 amplifiers, Halbach forces.
 
-Timing (DESIGN.md: one sample of computation delay): the force command computed from the measurements
+Timing (one sample of computation delay): the force command computed from the measurements
 at t_k is commutated with the array positions of t_k and drives the current loops over
 [t_{k+1}, t_{k+2}); the force held over that period is Gamma i_avg, the force per amp times the period's
 average phase currents (the plant holds forces per period). `ActuatorChain` does all of it in one
@@ -8,10 +8,11 @@ discrete update (the simulation's actuator block); `Commutation` and `HalbachAct
 blocks and `PA12Amplifiers` is the discrete, delaying one, for users composing their own diagrams (the
 only difference: HalbachActuators uses the live array position instead of the one latched at t_k).
 
-Ports (DESIGN.md): force channels [F_t1, F_z1, ..., F_t4, F_z4]; array_motion (24) = array-centre
-displacements dx, dy, dz of arrays 1..4, then their velocities, stage frame (m, m/s); currents =
-phases A, B, C of array 1, then 2, 3, 4. The physics is stage_sim.magnetics and stage_sim.amplifier;
-ActuatorModel only precomputes it for a fast step.
+Ports (named; sizes from the design's A arrays, signal names in stage_sim.instruments): force channels
+(2A: thrust and vertical force of each array); array_motion (6A) = array-centre displacements dx, dy, dz
+of every array, then their velocities, stage frame (m, m/s); currents (3A) = the phases of every array.
+The physics is stage_sim.magnetics and stage_sim.amplifier; ActuatorModel only precomputes it for a
+fast step.
 """
 from __future__ import annotations
 
@@ -19,7 +20,8 @@ import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from ..amplifier import amplifier_step, current_loop
-from ..magnetics import build_motor, force_per_amp, motion_indices
+from ..instruments import motion_indices
+from ..magnetics import build_motor, force_per_amp
 
 
 class ActuatorModel:
@@ -34,8 +36,10 @@ class ActuatorModel:
         m = self.motor = build_motor(design, hardware)
         self.period = hardware.sampling.period
         self.loop = current_loop(m.resistance, m.inductance, hardware.amplifier, self.period)
-        self._position, self._vertical = motion_indices()
-        self._velocity = np.column_stack(motion_indices()) + 12  # (4, 2): thrust-axis, vertical rates
+        self.n_arrays = na = len(design.arrays)
+        self.n_forces, self.n_phases, self.n_motion = 2 * na, 3 * na, 6 * na
+        self._position, self._vertical = motion_indices(design)
+        self._velocity = np.column_stack(motion_indices(design)) + 3 * na  # (A, 2): thrust-axis, vertical rates
         self._nk = m.orders * m.wavenumber
         self._half_travel = m.travel / 2
         x = np.linspace(-1, 1, 4 * len(m.orders) + 3) * self._half_travel
@@ -53,36 +57,36 @@ class ActuatorModel:
         self._kappa = kappa
 
     def coordinates(self, motion):
-        """(thrust-axis position (4,), gap (4,)) of the arrays from array_motion."""
+        """(thrust-axis position (A,), gap (A,)) of the arrays from array_motion."""
         return motion[self._position], self.motor.nominal_gap + motion[self._vertical]
 
     def _harmonics(self, x, gap):
         return np.exp(np.outer(x, 1j * self._nk) - np.outer(gap, self._nk))  # (4, H): e^{-nkg} e^{i nkx}
 
     def gamma(self, x, gap, harmonics=None):
-        """Force per amp (4, 2, 3) of the full model at the arrays' positions."""
+        """Force per amp (A, 2, 3) of the full model at the arrays' positions."""
         if not self._fast or np.abs(x).max() > self._half_travel:
             return force_per_amp(self.motor, x, gap)
         z = self._harmonics(x, gap) if harmonics is None else harmonics
-        return (z.view(float) @ self._coef).reshape(4, 2, 3)
+        return (z.view(float) @ self._coef).reshape(-1, 2, 3)
 
     def commutation(self, force_command, x, gap, harmonics=None):
-        """Phase currents (12,): inverse Park on the fundamental, i = Gamma_1^+ F (magnetics.commutate)."""
+        """Phase currents (3A,): inverse Park on the fundamental, i = Gamma_1^+ F (magnetics.commutate)."""
         z = self._harmonics(x, gap) if harmonics is None else harmonics
-        g1 = (np.ascontiguousarray(z[:, 0]).view(float).reshape(4, 2) @ self.motor.park).reshape(4, 2, 3)
-        f = force_command.reshape(4, 2, 1)
+        g1 = (np.ascontiguousarray(z[:, 0]).view(float).reshape(-1, 2) @ self.motor.park).reshape(-1, 2, 3)
+        f = force_command.reshape(-1, 2, 1)
         if self._balanced:  # Gamma_1 Gamma_1^T = kappa exp(-2kg) I for phases 120 degrees apart
             return (np.swapaxes(g1, 1, 2) @ f).ravel() / np.repeat(self._kappa * np.abs(z[:, 0]) ** 2, 3)
         g1t = np.swapaxes(g1, 1, 2)
         return (g1t @ np.linalg.solve(g1 @ g1t, f)).ravel()
 
     def emf(self, gamma, motion):
-        """Back-EMF per phase (12,) = Gamma^T v (reciprocity)."""
+        """Back-EMF per phase (3A,) = Gamma^T v (reciprocity)."""
         return (np.swapaxes(gamma, 1, 2) @ motion[self._velocity][:, :, None]).ravel()
 
     @staticmethod
     def forces(gamma, currents):
-        return (gamma @ currents.reshape(4, 3, 1)).ravel()
+        return (gamma @ currents.reshape(-1, 3, 1)).ravel()
 
     def step(self, force_command, motion, current, integral):
         """One period of the fused chain: (forces, average currents, voltages, saturated, current, integral)."""
@@ -104,9 +108,9 @@ class ActuatorModel:
                 lp.resistance, lp.current_limit, lp.voltage_limit, lp.substeps)
 
     def steady_state(self, forces, motion=None):
-        """Amplifier state (current, integral) holding `forces` (8,) at rest, at the array positions of
-        `motion` (24, default: the set point)."""
-        x, gap = self.coordinates(np.zeros(24) if motion is None else np.asarray(motion, float))
+        """Amplifier state (current, integral) holding `forces` (2A,) at rest, at the array positions of
+        `motion` (6A, default: the set point)."""
+        x, gap = self.coordinates(np.zeros(self.n_motion) if motion is None else np.asarray(motion, float))
         current = self.commutation(np.asarray(forces, float), x, gap)
         return current, self.loop.resistance / self.loop.ki * current  # v = R i: Ki x = R i at rest
 
@@ -115,8 +119,11 @@ class _Discrete(LeafSystem):
     """Periodic discrete update at the controller period; state-held outputs (no Python on reads)."""
 
     def __init__(self, design, hardware, inputs, outputs, internal=()):
+        """inputs/outputs/internal: (name, size) pairs; a size may be a function of the ActuatorModel."""
         super().__init__()
         self.model = ActuatorModel(design, hardware)
+        size = (lambda n: n(self.model) if callable(n) else n)
+        inputs, outputs, internal = ([(name, size(n)) for name, n in group] for group in (inputs, outputs, internal))
         self._inputs = [self.DeclareVectorInputPort(name, size) for name, size in inputs]
         self._groups = {}
         for name, size in outputs:
@@ -131,14 +138,14 @@ class _Discrete(LeafSystem):
 
 
 class Commutation(LeafSystem):
-    """force_command (8) + array_motion (24) -> current_command (12): inverse Park per array, feed-through."""
+    """force_command (2A) + array_motion (6A) -> current_command (3A): inverse Park per array, feed-through."""
 
     def __init__(self, design, hardware):
         super().__init__()
-        self.model = ActuatorModel(design, hardware)
-        self._force = self.DeclareVectorInputPort("force_command", 8)
-        self._motion = self.DeclareVectorInputPort("array_motion", 24)
-        self.DeclareVectorOutputPort("current_command", BasicVector(12), self._calc)
+        m = self.model = ActuatorModel(design, hardware)
+        self._force = self.DeclareVectorInputPort("force_command", m.n_forces)
+        self._motion = self.DeclareVectorInputPort("array_motion", m.n_motion)
+        self.DeclareVectorOutputPort("current_command", BasicVector(m.n_phases), self._calc)
 
     def _calc(self, context, output):
         x, gap = self.model.coordinates(self._motion.Eval(context))
@@ -146,13 +153,14 @@ class Commutation(LeafSystem):
 
 
 class PA12Amplifiers(_Discrete):
-    """current_command (12) + array_motion (24, back-EMF) -> currents (12, period average), voltages,
-    saturated (12 each), held over the period after the update (the one-sample delay)."""
+    """current_command (3A) + array_motion (6A, back-EMF) -> currents (3A, period average), voltages,
+    saturated (3A each), held over the period after the update (the one-sample delay)."""
 
     def __init__(self, design, hardware):
-        super().__init__(design, hardware, [("current_command", 12), ("array_motion", 24)],
-                         [("currents", 12), ("voltages", 12), ("saturated", 12)],
-                         [("current", 12), ("integral", 12)])
+        ph = (lambda m: m.n_phases)
+        super().__init__(design, hardware, [("current_command", ph), ("array_motion", lambda m: m.n_motion)],
+                         [("currents", ph), ("voltages", ph), ("saturated", ph)],
+                         [("current", ph), ("integral", ph)])
 
     def _update(self, context, state):
         command, motion = (port.Eval(context) for port in self._inputs)
@@ -164,21 +172,22 @@ class PA12Amplifiers(_Discrete):
             state.set_value(group, value)
 
     def set_steady_state(self, context, forces, motion=None):
-        """Start holding `forces` (8,) at rest (amplifier states consistent with the held currents)."""
+        """Start holding `forces` (2A,) at rest (amplifier states consistent with the held currents)."""
         current, integral = self.model.steady_state(forces, motion)
-        for group, value in enumerate((current, np.zeros(12), np.zeros(12), current, integral)):
+        zero = np.zeros(self.model.n_phases)
+        for group, value in enumerate((current, zero, zero, current, integral)):
             context.SetDiscreteState(group, value)
 
 
 class HalbachActuators(LeafSystem):
-    """currents (12) + array_motion (24) -> forces (8) = Gamma(position, gap) i, feed-through."""
+    """currents (3A) + array_motion (6A) -> forces (2A) = Gamma(position, gap) i, feed-through."""
 
     def __init__(self, design, hardware):
         super().__init__()
-        self.model = ActuatorModel(design, hardware)
-        self._currents = self.DeclareVectorInputPort("currents", 12)
-        self._motion = self.DeclareVectorInputPort("array_motion", 24)
-        self.DeclareVectorOutputPort("forces", BasicVector(8), self._calc)
+        m = self.model = ActuatorModel(design, hardware)
+        self._currents = self.DeclareVectorInputPort("currents", m.n_phases)
+        self._motion = self.DeclareVectorInputPort("array_motion", m.n_motion)
+        self.DeclareVectorOutputPort("forces", BasicVector(m.n_forces), self._calc)
 
     def _calc(self, context, output):
         x, gap = self.model.coordinates(self._motion.Eval(context))
@@ -188,15 +197,23 @@ class HalbachActuators(LeafSystem):
 class ActuatorChain(_Discrete):
     """Commutation, PA12Amplifiers and HalbachActuators in one discrete update (one Python callback).
 
-    force_command (8) + array_motion (24) -> forces (8) and telemetry (44: the forces, period-average
-    currents, end-of-period voltages, saturation flags), held over the period after the update.
+    force_command (2A) + array_motion (6A) -> forces (2A) and telemetry (2A + 9A: the forces, period-average
+    currents, end-of-period voltages, saturation flags; names in `telemetry_names`), held over the period
+    after the update.
     """
 
     def __init__(self, design, hardware):
-        super().__init__(design, hardware, [("force_command", 8), ("array_motion", 24)],
-                         [("forces", 8), ("telemetry", 44)], [("amplifier", 24)])
+        from ..instruments import telemetry_names
+
+        tel = (lambda m: m.n_forces + 3 * m.n_phases)
+        super().__init__(design, hardware, [("force_command", lambda m: m.n_forces),
+                                            ("array_motion", lambda m: m.n_motion)],
+                         [("forces", lambda m: m.n_forces), ("telemetry", tel)],
+                         [("amplifier", lambda m: 2 * m.n_phases)])
+        self.telemetry_names = telemetry_names(design)
         self._kernel = self.model.kernel_args()
-        self._out = (np.empty(8), np.empty(44), np.empty(24))
+        m = self.model
+        self._out = (np.empty(m.n_forces), np.empty(tel(m)), np.empty(2 * m.n_phases))
         self._force, self._motion = self._inputs
         if self._kernel is not None:
             from .kernels import chain_step
@@ -208,7 +225,8 @@ class ActuatorChain(_Discrete):
         amp = context.get_discrete_state(2).get_value()
         f, tel, new = self._out
         if self._kernel is None or not self._step(force, motion, amp, f, tel, new, *self._kernel):
-            f, average, voltage, saturated, current, integral = self.model.step(force, motion, amp[:12], amp[12:])
+            n = self.model.n_phases
+            f, average, voltage, saturated, current, integral = self.model.step(force, motion, amp[:n], amp[n:])
             tel = np.concatenate((f, average, voltage, saturated))
             new = np.concatenate((current, integral))
         state.set_value(0, f)
@@ -216,8 +234,11 @@ class ActuatorChain(_Discrete):
         state.set_value(2, new)
 
     def set_steady_state(self, context, forces, motion=None):
-        """Start holding `forces` (8,) at rest at the arrays' positions in `motion` (24)."""
-        current, integral = self.model.steady_state(forces, motion)
-        context.SetDiscreteState(0, np.asarray(forces, float))
-        context.SetDiscreteState(1, np.concatenate((np.asarray(forces, float), current, np.zeros(24))))
+        """Start holding `forces` (2A,) at rest at the arrays' positions in `motion` (6A)."""
+        m = self.model
+        current, integral = m.steady_state(forces, motion)
+        x, gap = m.coordinates(np.zeros(m.n_motion) if motion is None else np.asarray(motion, float))
+        held = m.forces(m.gamma(x, gap), current)  # what those currents give through the full force map
+        context.SetDiscreteState(0, held)
+        context.SetDiscreteState(1, np.concatenate((held, current, np.zeros(2 * m.n_phases))))
         context.SetDiscreteState(2, np.concatenate((current, integral)))

@@ -131,12 +131,18 @@ class StageView:
         self.meshcat.Flush()
 
 
+def check_port(port):
+    """None (Drake picks 7000-7099) or an integer port 1024..65535 (Drake refuses privileged ports)."""
+    if port is not None:
+        _integer("port", port, 1024, 65535, "an integer port 1024..65535 (or none: Drake picks 7000-7099)")
+
+
 def start_meshcat(port=None):
     """Drake's Meshcat server on localhost at `port` (None: Drake picks one in 7000-7099); if the port
     is taken, the next free one. The caller prints meshcat.web_url()."""
     if port is None:
         return Meshcat(MeshcatParams(host="localhost", show_stats_plot=False))
-    port = _integer("port", port, 1, 65535, "an integer port 1..65535 (or none: Drake picks 7000-7099)")
+    check_port(port)
     for p in range(port, min(port + PORT_ATTEMPTS, 65536)):
         try:
             return Meshcat(MeshcatParams(host="localhost", port=p, show_stats_plot=False))

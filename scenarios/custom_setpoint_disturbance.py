@@ -1,0 +1,75 @@
+#!/usr/bin/env python3
+"""A user-defined setpoint and an external disturbance force, written in Python (no settings file).
+
+The proposed stage follows a 2 um, 40 Hz sinusoidal z setpoint (with its exact acceleration for the
+feedforward) while a 0.5 N vertical force pulse (a cable-slab snag, say) hits array_1 at t = 60 ms for
+5 ms. Prints the true z error before, during and after the pulse and the twist (q1) it excites.
+
+    python scenarios/custom_setpoint_disturbance.py [--design FILE] [--out DIR]
+"""
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from stage_sim.config import load_design, load_hardware
+from stage_sim.diagram import Scenario
+from stage_sim.errors import ModelError, SimulationError
+from stage_sim.paths import model_path
+from stage_sim.pipeline import evaluate
+from stage_sim.setpoints import Profile
+from stage_sim.simulate import plot_data, run
+from stage_sim.viz.figures import plot_run
+
+DURATION = 0.12  # s
+AMPLITUDE, FREQUENCY = 2e-6, 40.0  # m, Hz
+PULSE = (0.060, 0.065, 0.5)  # start (s), end (s), force (N)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--design", default=str(model_path("stage_proposed.toml")), help="design file (default: proposed)")
+    p.add_argument("--out", default="out", help="output folder for the PNG (default: %(default)s)")
+    args = p.parse_args(argv)
+    try:
+        design, hardware = load_design(args.design), load_hardware(model_path("hardware.toml"))
+        ev = evaluate(design, hardware)
+        blocks = ev.blocks
+        # the setpoint: position and acceleration of every controlled channel, sampled at the controller rate
+        t = np.arange(int(round(DURATION / blocks.dt)) + 1) * blocks.dt
+        position, acceleration = np.zeros((len(t), blocks.n_c)), np.zeros((len(t), blocks.n_c))
+        k = blocks.channels.index("z")
+        w = 2 * np.pi * FREQUENCY
+        position[:, k] = AMPLITUDE * (1 - np.cos(w * t))
+        acceleration[:, k] = AMPLITUDE * w ** 2 * np.cos(w * t)
+        profile = Profile(blocks.dt, position, acceleration)
+
+        # the disturbance: a function of time returning one force per force channel (N), by name
+        channel = blocks.force_names.index("array_1.vertical")
+
+        def disturbance(time):
+            f = np.zeros(blocks.n_f)
+            if PULSE[0] <= time < PULSE[1]:
+                f[channel] = PULSE[2]
+            return f
+
+        scenario = Scenario("custom_setpoint_disturbance", DURATION, profile, disturbance=disturbance)
+        log = run(design, hardware, scenario, blocks)
+        err = log.reference[:, k] - log["modal_coordinates"]["z"]
+        for label, (a, b) in (("before the pulse", (0.02, PULSE[0])), ("during/after", (PULSE[0], PULSE[0] + 0.02)),
+                              ("recovered", (PULSE[0] + 0.04, DURATION))):
+            sel = (log.t >= a) & (log.t < b)
+            print(f"{design.name}: z error {label:16s} peak {np.abs(err[sel]).max() * 1e9:8.1f} nm")
+        if "q1" in log.channels:
+            print(f"  peak twist coordinate q1 {np.abs(log['modal_coordinates']['q1']).max():.3g} (mass-normalized)")
+        plot_run(Path(args.out) / f"{scenario.name}.png", [plot_data(log, design.name)], scenario.name)
+        print(f"wrote {args.out}/{scenario.name}.png")
+    except (ModelError, SimulationError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,294 @@
+"""Force maps (stage_sim.forcemap) against magpylib, their spline, kernels, commutation and cache.
+
+The map is built once per session in a temporary cache directory. The reference is a separate magpylib
+setup: Cuboid objects moved along a path, the winding as Gauss-Legendre current filaments (Polyline loops
+with semicircular end turns) and magpylib.getFT, at seeded random points between the grid points.
+Errors are normalized per phase and component by that component's peak |value| over the whole map: the
+full scale of that channel; the transverse components Fv, Tu, Tz are 2-3 orders of magnitude below Fu,
+Fz, Tv, so a common force or torque scale would not test them at all, and a relative error is undefined
+where a component crosses zero.
+"""
+import dataclasses
+import math
+import time
+from pathlib import Path
+
+import magpylib as magpy
+import numpy as np
+import pytest
+
+from stage_sim import forcemap as fm
+from stage_sim import magnetics as mg
+from stage_sim.config import load_hardware
+from stage_sim.paths import cache_dir, set_cache_dir
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+
+
+@pytest.fixture(scope="module")
+def hardware():
+    return load_hardware(MODELS / "hardware.toml")
+
+
+@pytest.fixture(scope="module")
+def motor(proposed_design, hardware):
+    return mg.build_motor(proposed_design, hardware)
+
+
+@pytest.fixture(scope="module")
+def built(proposed_design, hardware, motor, tmp_path_factory):
+    """(map, build seconds) of the proposed design, built in a fresh cache directory."""
+    set_cache_dir(tmp_path_factory.mktemp("cache"))
+    try:
+        spec = fm.force_map_spec(motor, proposed_design, hardware)
+        start = time.perf_counter()
+        force_map = fm.build_force_map(spec)
+        yield force_map, time.perf_counter() - start
+    finally:
+        set_cache_dir(None)
+
+
+@pytest.fixture(scope="module")
+def force_map(built):
+    return built[0]
+
+
+# ----------------------------------------------------------------------------------------------
+# independent magpylib setup
+# ----------------------------------------------------------------------------------------------
+def racetrack(coils, center, leg_y, n_across, n_deep, n_arc):
+    """One coil per ampere: n_across x n_deep Gauss-Legendre filament loops over the leg cross-section
+    (top at z = 0), legs at center -+ a through the y vertices `leg_y`, semicircular end turns of radius a
+    in n_arc chords; +y in the x < center leg."""
+    ga, wa = np.polynomial.legendre.leggauss(n_across)
+    gs, ws = np.polynomial.legendre.leggauss(n_deep)
+    half = coils.active_length / 2
+    arc = np.linspace(np.pi, 0.0, n_arc + 1)[1:-1]
+    loops = []
+    for a, wi in zip(coils.leg_pitch / 2 + ga * coils.leg_width / 2, wa):
+        xy = np.vstack((np.column_stack((np.full(len(leg_y), center - a), leg_y)),
+                        np.column_stack((center + a * np.cos(arc), half + a * np.sin(arc))),
+                        np.column_stack((np.full(len(leg_y), center + a), leg_y[::-1])),
+                        np.column_stack((center - a * np.cos(arc), -half - a * np.sin(arc))),
+                        [(center - a, leg_y[0])]))
+        for s, wj in zip((gs + 1) / 2 * coils.winding_thickness, ws):
+            loops.append(magpy.current.Polyline(current=coils.turns * wi * wj / 4,
+                                                vertices=np.column_stack((xy, np.full(len(xy), -s)))))
+    return magpy.Collection(*loops)
+
+
+def reference_path(design, hardware, motor, points, leg_segments=90, arc_segments=24, n_across=6, n_deep=8):
+    """(p, 3, 6) reference at p points (u, v, gap): the array moves along a magpylib path past a fixed
+    winding; legs and arcs in uniform segments. getFT's midpoint rule along the filaments errs by O(h^2),
+    so two runs (segment length h and h/2) are combined by Richardson extrapolation, (4 F_h/2 - F_h) / 3
+    (measured on grid points: <= 9e-4 of each component's peak, from 2e-2 for h alone in Tu)."""
+    coils, m = hardware.coils, design.magnets
+    points = np.asarray(points, float)
+    seg = hardware.halbach.segments_per_period
+    width, br = hardware.halbach.period / seg, design.magnet_material.remanence
+    bars = round(m.length / width)
+    mid = (bars - 1) / 2
+    array = magpy.Collection(*[
+        magpy.magnet.Cuboid(dimension=(width, m.width, m.thickness),
+                            polarization=br * np.array([np.sin(a), 0.0, np.cos(a)]),
+                            position=np.column_stack((points[:, 0] + (j - mid) * width, points[:, 1],
+                                                      points[:, 2] + m.thickness / 2)))
+        for j, a in enumerate((np.arange(bars) - mid) * 2 * np.pi / seg)])
+    pivot = np.column_stack((points[:, :2], points[:, 2] + m.thickness / 2))
+    runs = []
+    for k in (1, 2):
+        y = np.linspace(-coils.active_length / 2, coils.active_length / 2, k * leg_segments + 1)
+        phases = [magpy.Collection(*[racetrack(coils, c, y, n_across, n_deep, k * arc_segments)
+                                     for c in motor.coil_centers[p]]) for p in range(3)]
+        force, torque = magpy.getFT(array, phases, pivot=np.broadcast_to(pivot, (3,) + pivot.shape),
+                                    meshing=2 * k * (leg_segments + arc_segments), squeeze=False)
+        runs.append(-np.concatenate((force[0], torque[0]), axis=-1))
+    return (4 * runs[1] - runs[0]) / 3
+
+
+def off_grid(rng, grid, n, lo=None, hi=None):
+    """n points of a (lower, upper, count) grid's cells in [lo, hi], each 0.2-0.8 of a step from a node."""
+    step = (grid[1] - grid[0]) / (grid[2] - 1)
+    lo = grid[0] if lo is None else lo
+    hi = grid[1] if hi is None else hi
+    cells = rng.integers(math.ceil((lo - grid[0]) / step - 1e-9), math.floor((hi - grid[0]) / step + 1e-9), n)
+    return grid[0] + (cells + rng.uniform(0.2, 0.8, n)) * step
+
+
+def peaks(force_map):
+    """(3, 6) peak |value| of each phase and component over the whole map (the error normalization)."""
+    return np.abs(force_map.values).max(axis=(0, 1, 2))
+
+
+# ----------------------------------------------------------------------------------------------
+# tests
+# ----------------------------------------------------------------------------------------------
+def test_map_vs_magpylib(force_map, proposed_design, hardware, motor):
+    """Seeded random points between the grid points (u 7 within the +-9.5 mm travel, 3 out to +-15 mm;
+    v +-5 mm; gaps 0.5-3 mm): every phase and component within 1 % of its peak over the map (measured
+    <= 0.032 %, in Tz; against a finer reference at 40 such points, gaps 0.3-5 mm, <= 0.044 %)."""
+    spec, rng = force_map.spec, np.random.default_rng(20)
+    u = np.concatenate((off_grid(rng, spec.u_grid, 7, -9.5e-3, 9.5e-3),
+                        np.array([-1, 1, 1]) * off_grid(rng, spec.u_grid, 3, 9.5e-3, 15e-3)))
+    points = np.column_stack((u, off_grid(rng, spec.v_grid, 10), off_grid(rng, spec.gap_grid, 10, 0.5e-3, 3e-3)))
+    values, ok = force_map.evaluate(points[:, 0], points[:, 1], points[:, 2])
+    assert ok.all()
+    err = np.abs(values - reference_path(proposed_design, hardware, motor, points)) / peaks(force_map)
+    assert err.max() < 0.01, dict(zip(fm.COMPONENTS, err.max(axis=(0, 1))))
+
+
+def test_cache_hit(built, monkeypatch):
+    """A second build is a cache hit: no computation, the same values (build time: `make bench`)."""
+    force_map, _ = built
+    monkeypatch.setattr(fm, "compute_force_map", lambda *a, **k: pytest.fail("cache miss"))
+    again = fm.build_force_map(force_map.spec)
+    assert again.key == force_map.key and np.array_equal(again.values, force_map.values)
+
+
+def test_mirror_symmetry(force_map):
+    """Sign conventions: the array is odd under x -> -x with phases A <-> C (B to itself): F(-u) =
+    (-Fu, Fv, Fz), T(-u) = (Tu, -Tv, -Tz); under y -> -y, F(-v) = (Fu, -Fv, Fz), T(-v) = (-Tu, Tv, -Tz)
+    (each phase is computed separately by the build: measured 4e-13 of each component's peak)."""
+    vals, scale = force_map.values, peaks(force_map)
+    mirror_u = vals[::-1][:, :, :, ::-1] * np.array([-1, 1, 1, 1, -1, -1])
+    mirror_v = vals[:, ::-1] * np.array([1, -1, 1, -1, 1, -1])
+    assert (np.abs(mirror_u - vals).max(axis=(0, 1, 2)) < 1e-10 * scale).all()
+    assert (np.abs(mirror_v - vals).max(axis=(0, 1, 2)) < 1e-10 * scale).all()
+
+
+def test_spline_c1(force_map):
+    """At grid nodes inside the map, along each axis: the interpolant is continuous (jump < 1e-9 of the
+    peak) and so is its derivative: one-sided slopes over 1e-5 step agree within 1e-5 peak / step
+    (measured <= 8e-7); a piecewise-linear interpolant of the same data kinks by up to 1.6e-2, 9.5e-2,
+    4.4e-3 peak / step along u, v, gap."""
+    table, scale = force_map.table, peaks(force_map)
+    rng = np.random.default_rng(3)
+    for axis in range(3):
+        step, n = table.step[axis], table.count[axis]
+        for _ in range(8):
+            point = np.array([off_grid(rng, g, 1)[0] for g in (force_map.spec.u_grid, force_map.spec.v_grid,
+                                                                force_map.spec.gap_grid)])
+            point[axis] = table.lower[axis] + rng.integers(1, n - 1) * step
+            eps, delta = 1e-9 * step, 1e-5 * step
+            at = []
+            for x in (-eps - delta, -eps, eps, eps + delta):
+                p = point.copy()
+                p[axis] += x
+                values, ok = fm.evaluate(table, *p)
+                assert ok
+                at.append(values / scale)
+            assert np.abs(at[2] - at[1]).max() < 1e-9
+            slopes = (at[1] - at[0]) / delta * step, (at[3] - at[2]) / delta * step
+            assert np.abs(slopes[1] - slopes[0]).max() < 1e-5, (axis, point)
+
+
+def test_grid_values_and_out_of_range(force_map):
+    """The spline passes through the grid values; points outside the grid (by 1e-7 m), or NaN, are
+    flagged with NaN values and currents, never extrapolated; the bounds themselves are inside."""
+    table, spec = force_map.table, force_map.spec
+    grids = (spec.u_grid, spec.v_grid, spec.gap_grid)
+    u, v, g = np.meshgrid(*(fm.grid_points(x) for x in grids), indexing="ij")
+    values, ok = force_map.evaluate(u, v, g)
+    assert ok.all() and np.abs(values - force_map.values).max() < 1e-12 * np.abs(force_map.values).max()
+    centre = np.array([0.0, 0.0, 1e-3])
+    for axis, grid in enumerate(grids):
+        for bound, outside in ((grid[0], -1e-7), (grid[1], 1e-7)):
+            p = centre.copy()
+            p[axis] = bound
+            inside_values, inside_ok = fm.evaluate(table, *p)
+            assert inside_ok and np.isfinite(inside_values).all()
+            p[axis] = bound + outside
+            values, ok = fm.evaluate(table, *p)
+            currents, cok = fm.commutate(table, 1.0, 1.0, *p)
+            assert not ok and not cok and np.isnan(values).all() and np.isnan(currents).all()
+    values, ok = force_map.evaluate([np.nan, 0.0], [0.0, 0.0], [1e-3, 6e-3])
+    assert not ok.any() and np.isnan(values).all()
+    currents, ok = force_map.commutate(1.0, 0.0, [0.0, 20e-3], 0.0, 1e-3)
+    assert ok.tolist() == [True, False] and np.isnan(currents[1]).all() and np.isfinite(currents[0]).all()
+
+
+def test_map_commutation(force_map):
+    """Map commutation returns the commanded thrust and vertical force through the same interpolant to
+    1e-9 relative, with the minimum-norm currents (= pinv(A) f, A the Fu, Fz rows), over random points of
+    the whole map (vectorized wrapper = kernel)."""
+    spec, rng = force_map.spec, np.random.default_rng(4)
+    n = 200
+    u, v, g = (rng.uniform(grid[0], grid[1], n) for grid in (spec.u_grid, spec.v_grid, spec.gap_grid))
+    f = rng.normal(0.0, 10.0, (n, 2))
+    currents, ok = force_map.commutate(f[:, 0], f[:, 1], u, v, g)
+    values, vok = force_map.evaluate(u, v, g)
+    assert ok.all() and vok.all()
+    rows = values[:, :, [0, 2]].transpose(0, 2, 1)  # (n, [Fu, Fz], phase)
+    delivered = np.einsum("nfp,np->nf", rows, currents)
+    np.testing.assert_allclose(delivered, f, rtol=0, atol=1e-9 * np.abs(f).max())
+    minimum = np.einsum("npf,nf->np", np.linalg.pinv(rows), f)
+    np.testing.assert_allclose(currents, minimum, rtol=0, atol=1e-9 * np.abs(minimum).max())
+    single, sok = fm.commutate(force_map.table, f[0, 0], f[0, 1], u[0], v[0], g[0])
+    assert sok and np.array_equal(single, currents[0])
+
+
+def test_centre_phase_matches_fourier_model(force_map, motor):
+    """Sanity check against magnetics.force_per_amp: phase B (under the array centre) at |u| <= 5 mm,
+    v = 0, gaps 0.5-3 mm within 3 % of its force amplitude (measured: thrust 0.1-0.4 %, vertical 1.2-2.1 %,
+    growing with the gap; the model omits the fringing across the array's side edges). Over the travel the
+    outer phases differ by up to 11-19 % (thrust) and 6-8 % (vertical): the issue this map fixes."""
+    u = np.linspace(-5e-3, 5e-3, 11)
+    for gap in (0.5e-3, 1e-3, 2e-3, 3e-3):
+        values, ok = force_map.evaluate(u, 0.0, gap)
+        model = mg.force_per_amp(motor, u, np.full(11, gap))[:, :, 1]  # (u, [thrust, vertical])
+        amplitude = np.linalg.norm(model, axis=1).max()
+        assert ok.all() and np.abs(values[:, 1, [0, 2]] - model).max() < 0.03 * amplitude, gap
+
+
+def test_commutation_quality(force_map, motor):
+    """README figures over the +-9.5 mm travel: the map commutation is exact on the map (gain 1, no
+    ripple or cross-talk, 1e-9); the fundamental inverse Park is not (end effects: cross-talk > 1 %), and
+    the map law needs no more than 10 % extra peak current."""
+    for gap in (0.5e-3, 1e-3, 2e-3, 3e-3):
+        q = fm.commutation_quality(force_map, motor, gap)
+        exact, park = q["map"], q["fundamental"]
+        for gain in (exact.thrust_gain, exact.vertical_gain):
+            assert abs(gain[0] - 1) < 1e-9 and abs(gain[1] - 1) < 1e-9
+        assert max(exact.thrust_ripple, exact.thrust_to_vertical, exact.vertical_ripple,
+                   exact.vertical_to_thrust) < 1e-9
+        assert park.vertical_to_thrust > 0.01 and park.thrust_gain[0] < 1 < park.thrust_gain[1]
+        assert park.peak_current < exact.peak_current < 1.1 * park.peak_current
+    with pytest.raises(ValueError, match="outside the force map"):
+        fm.commutation_quality(force_map, motor, 6e-3)
+
+
+def test_cache_hash_and_recovery(force_map, tmp_path, monkeypatch):
+    """A small spec (thin winding, coarse grid) through the real build: geometry or grid changes change
+    the hash; a miss computes and writes; a hit does not compute; a truncated file or one whose content
+    does not match its checksum is recomputed and replaced."""
+    base = force_map.spec
+    step = base.bar_width / 14
+    spec = dataclasses.replace(base, winding_thickness=1e-3, u_grid=(-2 * step, 2 * step, 5),
+                               v_grid=(-1e-3, 1e-3, 4), gap_grid=(1e-3, 1.75e-3, 4))
+    key = fm.spec_hash(spec)
+    changed = [dataclasses.replace(spec, remanence=1.4), dataclasses.replace(spec, leg_width=6.9e-3),
+               dataclasses.replace(spec, coil_centers=((-0.017,), (0.0,), (0.017,))),
+               dataclasses.replace(spec, gap_grid=(1e-3, 2e-3, 5))]
+    assert len({key, *map(fm.spec_hash, changed)}) == 5 and fm.spec_hash(dataclasses.replace(spec)) == key
+    previous = cache_dir()
+    set_cache_dir(tmp_path)
+    calls = []
+    real = fm.compute_force_map
+    monkeypatch.setattr(fm, "compute_force_map", lambda s, progress=None: calls.append(1) or real(s, progress))
+    try:
+        first = fm.build_force_map(spec)
+        path = fm.cache_path(spec)
+        assert calls == [1] and path.is_file() and path.parent == tmp_path / "forcemaps" and path.stem == key
+        assert np.array_equal(fm.build_force_map(spec).values, first.values) and calls == [1]
+        data = path.read_bytes()
+        path.write_bytes(data[:len(data) // 2])
+        assert np.array_equal(fm.build_force_map(spec).values, first.values) and calls == [1, 1]
+        assert path.read_bytes() == data
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}
+        arrays["values"] = arrays["values"] * 1.001
+        np.savez(path, **arrays)
+        assert np.array_equal(fm.build_force_map(spec).values, first.values) and calls == [1, 1, 1]
+        assert np.array_equal(fm.build_force_map(spec, cache=False).values, first.values) and len(calls) == 4
+    finally:
+        set_cache_dir(previous)
