@@ -5,17 +5,17 @@ The proposed stage follows a 2 um, 40 Hz sinusoidal z setpoint (with its exact a
 feedforward) while a 0.5 N vertical force pulse (a cable-slab snag, say) hits array_1 at t = 60 ms for
 5 ms. Prints the true z error before, during and after the pulse and the twist (q1) it excites.
 
-    python scenarios/custom_setpoint_disturbance.py [--design FILE] [--out DIR]
+    python scenarios/custom_setpoint_disturbance.py [--design FILE ...] [--out DIR]   (default: the proposed design)
 """
-import argparse
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from stage_sim.cli import script_parser
 from stage_sim.config import load_design, load_hardware
 from stage_sim.diagram import Scenario
-from stage_sim.errors import ModelError, SimulationError
+from stage_sim.errors import exit_status
 from stage_sim.paths import model_path
 from stage_sim.pipeline import evaluate
 from stage_sim.setpoints import Profile
@@ -27,15 +27,10 @@ AMPLITUDE, FREQUENCY = 2e-6, 40.0  # m, Hz
 PULSE = (0.060, 0.065, 0.5)  # start (s), end (s), force (N)
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--design", default=str(model_path("stage_proposed.toml")), help="design file (default: proposed)")
-    p.add_argument("--out", default="out", help="output folder for the PNG (default: %(default)s)")
-    args = p.parse_args(argv)
-    try:
-        design, hardware = load_design(args.design), load_hardware(model_path("hardware.toml"))
-        ev = evaluate(design, hardware)
-        blocks = ev.blocks
+def custom(args):
+    hardware = load_hardware(model_path("hardware.toml"))
+    for design in [load_design(path) for path in args.design]:
+        blocks = evaluate(design, hardware).blocks
         # the setpoint: position and acceleration of every controlled channel, sampled at the controller rate
         t = np.arange(int(round(DURATION / blocks.dt)) + 1) * blocks.dt
         position, acceleration = np.zeros((len(t), blocks.n_c)), np.zeros((len(t), blocks.n_c))
@@ -63,13 +58,12 @@ def main(argv=None):
             print(f"{design.name}: z error {label:16s} peak {np.abs(err[sel]).max() * 1e9:8.1f} nm")
         if "q1" in log.channels:
             print(f"  peak twist coordinate q1 {np.abs(log['modal_coordinates']['q1']).max():.3g} (mass-normalized)")
-        plot_run(Path(args.out) / f"{scenario.name}.png", [plot_data(log, design.name)], scenario.name)
-        print(f"wrote {args.out}/{scenario.name}.png")
-    except (ModelError, SimulationError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+        png = Path(args.out) / f"{scenario.name}_{design.name}.png"
+        plot_run(png, [plot_data(log, design.name)], scenario.name)
+        print(f"wrote {png}")
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    parser = script_parser(__doc__)
+    parser.set_defaults(design=[str(model_path("stage_proposed.toml"))])
+    sys.exit(exit_status(custom, parser.parse_args(), prog="custom_setpoint_disturbance"))

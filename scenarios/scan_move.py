@@ -8,55 +8,41 @@ An example of the Python API: load, evaluate, simulate, read the log by name, co
     python scenarios/scan_move.py                                  # both designs, results in out/
     python scenarios/scan_move.py --design models/stage_proposed.toml
 """
-import argparse
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from stage_sim.cli import script_parser
 from stage_sim.config import load_design, load_hardware, load_scenario
-from stage_sim.errors import ModelError, SimulationError
+from stage_sim.errors import exit_status
 from stage_sim.paths import model_path
 from stage_sim.pipeline import evaluate
 from stage_sim.simulate import moving_stats, plot_data, run, save_run, scenario_from_settings, servo_metrics
 from stage_sim.viz.figures import plot_run
 
-SETTINGS = Path(__file__).with_suffix(".toml")
 
-
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--settings", default=str(SETTINGS), help="scenario settings (default: %(default)s)")
-    p.add_argument("--design", nargs="+", default=[str(model_path(f"stage_{n}.toml")) for n in ("baseline", "proposed")],
-                   help="design files (default: the shipped baseline and proposed designs)")
-    p.add_argument("--out", default="out", help="output folder (default: %(default)s)")
-    args = p.parse_args(argv)
-    try:
-        settings = load_scenario(args.settings)
-        hardware = load_hardware(model_path("hardware.toml"))
-        designs = [load_design(path) for path in args.design]
-        curves, names = [], []
-        for design in designs:
-            ev = evaluate(design, hardware)
-            log = run(design, hardware, scenario_from_settings(settings, ev.blocks), ev.blocks)
-            # the scan window (labels of the profile) and the exposure-time MA / MSD of the z error
-            labels = log.info["profile"].labels
-            window = (log.t >= labels["constant_start"]) & (log.t <= labels["constant_end"])
-            z_error = log.reference[:, log.channels.index("z")] - log["modal_coordinates"]["z"]
-            n = max(2, int(round(labels["exposure_time"] / ev.blocks.dt)))
-            ma, msd = moving_stats(z_error[window, None], n)
-            print(f"{design.name}: z during the scan: max |MA| {np.abs(ma).max() * 1e9:.2f} nm, "
-                  f"max MSD {msd.max() * 1e9:.2f} nm over {labels['exposure_time'] * 1e3:.0f} ms windows")
-            save_run(log, servo_metrics(log, settings), args.out, f"{settings.name}_{design.name}")
-            curves.append(plot_data(log, design.name))
-            names.append(design.name)
-        plot_run(Path(args.out) / f"{settings.name}.png", curves, f"{settings.name}: " + " vs ".join(names))
-        print(f"wrote {args.out}/{settings.name}_*.npz/.csv/_metrics.json and {args.out}/{settings.name}.png")
-    except (ModelError, SimulationError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+def scan(args):
+    settings = load_scenario(args.settings)
+    hardware = load_hardware(model_path("hardware.toml"))
+    designs = [load_design(path) for path in args.design]
+    curves = []
+    for design in designs:
+        ev = evaluate(design, hardware)
+        log = run(design, hardware, scenario_from_settings(settings, ev.blocks), ev.blocks)
+        # the scan window (labels of the profile) and the exposure-time MA / MSD of the z error
+        labels = log.info["profile"].labels
+        window = (log.t >= labels["constant_start"]) & (log.t <= labels["constant_end"])
+        z_error = log.reference[:, log.channels.index("z")] - log["modal_coordinates"]["z"]
+        ma, msd = moving_stats(z_error[window, None], max(2, int(round(labels["exposure_time"] / ev.blocks.dt))))
+        print(f"{design.name}: z during the scan: max |MA| {np.abs(ma).max() * 1e9:.2f} nm, "
+              f"max MSD {msd.max() * 1e9:.2f} nm over {labels['exposure_time'] * 1e3:.0f} ms windows")
+        save_run(log, servo_metrics(log, settings), args.out, f"{settings.name}_{design.name}")
+        curves.append(plot_data(log, design.name))
+    plot_run(Path(args.out) / f"{settings.name}.png", curves, f"{settings.name}: " + " vs ".join(d.name for d in designs))
+    print(f"wrote {args.out}/{settings.name}_*.npz/.csv/_metrics.json and {args.out}/{settings.name}.png")
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(exit_status(scan, script_parser(__doc__, Path(__file__).with_suffix(".toml")).parse_args(),
+                         prog="scan_move"))

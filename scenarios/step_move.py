@@ -9,62 +9,49 @@ Copy it and change what you need.
     python scenarios/step_move.py                                  # both designs, results in out/
     python scenarios/step_move.py --design models/stage_proposed.toml --structure fused
 """
-import argparse
 import sys
 from pathlib import Path
 
+from stage_sim.cli import script_parser
 from stage_sim.config import load_design, load_hardware, load_scenario
-from stage_sim.errors import ModelError, SimulationError
+from stage_sim.errors import exit_status
 from stage_sim.paths import model_path
 from stage_sim.pipeline import evaluate
 from stage_sim.present import metrics_table
 from stage_sim.simulate import plot_data, run, save_run, scenario_from_settings, servo_metrics
 from stage_sim.viz.figures import plot_run
 
-SETTINGS = Path(__file__).with_suffix(".toml")
 
-
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--settings", default=str(SETTINGS), help="scenario settings (default: %(default)s)")
-    p.add_argument("--design", nargs="+", default=[str(model_path(f"stage_{n}.toml")) for n in ("baseline", "proposed")],
-                   help="design files (default: the shipped baseline and proposed designs)")
-    p.add_argument("--structure", choices=["blocks", "fused"], default="blocks",
-                   help="Diagram: the paper's Fig. 3 as named systems (blocks, default) or the fast path (fused)")
-    p.add_argument("--out", default="out", help="output folder (default: %(default)s)")
-    args = p.parse_args(argv)
-    try:
-        # 1. the models: validated, SI units
-        settings = load_scenario(args.settings)
-        hardware = load_hardware(model_path("hardware.toml"))
-        designs = [load_design(path) for path in args.design]
-        results, curves = {}, []
-        for design in designs:
-            # 2. one evaluation pipeline: FE modes -> plant -> T_y, T_u -> seven tuned SISO loops
-            ev = evaluate(design, hardware)
-            print(f"{design.name}: {ev.row['mass_kg']:.3f} kg, first mode {ev.row['f1_hz']:.1f} Hz, z bandwidth "
-                  f"{ev.row['bandwidth_hz']['z']:.1f} Hz")
-            # 3. the closed-loop Drake Diagram for the scenario, simulated
-            scenario = scenario_from_settings(settings, ev.blocks, structure=args.structure)
-            log = run(design, hardware, scenario, ev.blocks)
-            # 4. the log, read by name
-            z_error = log.reference[:, log.channels.index("z")] - log["modal_coordinates"]["z"]
-            hover = log["forces"]["array_1.vertical"]
-            print(f"  peak true z error {abs(z_error).max() * 1e6:.3f} um; array_1 carries {hover[0]:.2f} N at rest, "
-                  f"peak phase current {abs(log['currents'].data).max():.2f} A")
-            metrics = servo_metrics(log, settings)
-            save_run(log, metrics, args.out, f"{settings.name}_{design.name}")
-            results[design.name] = metrics
-            curves.append(plot_data(log, design.name))
-        # 5. a table and a plot
-        print(metrics_table(results))
-        plot_run(Path(args.out) / f"{settings.name}.png", curves, f"{settings.name}: " + " vs ".join(results))
-        print(f"wrote {args.out}/{settings.name}_*.npz/.csv/_metrics.json and {args.out}/{settings.name}.png")
-    except (ModelError, SimulationError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+def simulate(args):
+    # 1. the models: validated, SI units
+    settings = load_scenario(args.settings)
+    hardware = load_hardware(model_path("hardware.toml"))
+    designs = [load_design(path) for path in args.design]
+    results, curves = {}, []
+    for design in designs:
+        # 2. one evaluation pipeline: FE modes -> plant -> T_y, T_u -> seven tuned SISO loops
+        ev = evaluate(design, hardware)
+        print(f"{design.name}: {ev.row['mass_kg']:.3f} kg, first mode {ev.row['f1_hz']:.1f} Hz, z bandwidth "
+              f"{ev.row['bandwidth_hz']['z']:.1f} Hz")
+        # 3. the closed-loop Drake Diagram for the scenario, simulated
+        log = run(design, hardware, scenario_from_settings(settings, ev.blocks, structure=args.structure), ev.blocks)
+        # 4. the log, read by name
+        z_error = log.reference[:, log.channels.index("z")] - log["modal_coordinates"]["z"]
+        hover = log["forces"]["array_1.vertical"]
+        print(f"  peak true z error {abs(z_error).max() * 1e6:.3f} um; array_1 carries {hover[0]:.2f} N at rest, "
+              f"peak phase current {abs(log['currents'].data).max():.2f} A")
+        metrics = servo_metrics(log, settings)
+        save_run(log, metrics, args.out, f"{settings.name}_{design.name}")
+        results[design.name] = metrics
+        curves.append(plot_data(log, design.name))
+    # 5. a table and a plot
+    print(metrics_table(results))
+    plot_run(Path(args.out) / f"{settings.name}.png", curves, f"{settings.name}: " + " vs ".join(results))
+    print(f"wrote {args.out}/{settings.name}_*.npz/.csv/_metrics.json and {args.out}/{settings.name}.png")
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    parser = script_parser(__doc__, Path(__file__).with_suffix(".toml"))
+    parser.add_argument("--structure", choices=["blocks", "fused"], default="blocks",
+                        help="Diagram: the paper's Fig. 3 as named systems (blocks, default) or the fast path (fused)")
+    sys.exit(exit_status(simulate, parser.parse_args(), prog="step_move"))

@@ -6,7 +6,7 @@ import json
 import sys
 import time
 
-from .errors import ModelError, SimulationError
+from .errors import ModelError, exit_status
 from .paths import model_path
 
 HARDWARE = str(model_path("hardware.toml"))
@@ -414,18 +414,23 @@ def build_parser():
 
 
 def main(argv=None):
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        if args.cache:
-            from .paths import set_cache_dir
+    args = build_parser().parse_args(argv)
+    if args.cache:
+        from .paths import set_cache_dir
 
-            set_cache_dir(args.cache)
-        args.func(args)
-    except (ModelError, SimulationError) as exc:
-        print(f"stage-sim {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+        set_cache_dir(args.cache)
+    return exit_status(args.func, args, prog=f"stage-sim {args.command}")
+
+
+def script_parser(doc: str, settings=None) -> argparse.ArgumentParser:
+    """The options every scenario script shares: --settings (if it has a settings file), --design, --out."""
+    p = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    if settings is not None:
+        p.add_argument("--settings", default=str(settings), help="scenario settings (default: %(default)s)")
+    p.add_argument("--design", nargs="+", default=[BASELINE, PROPOSED],
+                   help="design files (default: the shipped baseline and proposed designs)")
+    p.add_argument("--out", default="out", help="output folder (default: %(default)s)")
+    return p
 
 
 if __name__ == "__main__":

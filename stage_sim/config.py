@@ -122,6 +122,18 @@ class Optimization:
 
 
 @dataclass(frozen=True)
+class ModelUpdate:
+    """Corrections identified from a measurement (stage-sim frf --update): per flexible mode, in mode
+    order; modes beyond the lists keep the FE frequency and control.damping_ratio."""
+
+    frequency_scale: tuple[float, ...] = param("measured / FE natural frequency of modes 1, 2, ...", "", 0.5, 2.0,
+                                               default=())
+    damping_ratios: tuple[float, ...] = param("identified modal damping ratio of modes 1, 2, ...", "", 1e-5, 0.5,
+                                              default=())
+    source: str = param("where the corrections come from (measurement file, date)", default="")
+
+
+@dataclass(frozen=True)
 class StageMaterials:
     stage: str = param("structure material (materials.toml)")
 
@@ -139,6 +151,7 @@ class Design:
     materials: StageMaterials = param("materials")
     placement: Placement = param("sensor placement (eq. 3)", default=Placement())
     optimization: Optimization = param("optimizer settings", default=Optimization())
+    model_update: ModelUpdate = param("measured modal corrections", default=ModelUpdate())
     path: str = param("the file this design was read from", derived=True, default="<memory>")
     stage_material: Material = param("resolved", derived=True, default=None)
     magnet_material: Material = param("resolved", derived=True, default=None)

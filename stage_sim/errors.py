@@ -14,3 +14,15 @@ class ModelError(ValueError):
 
 class SimulationError(RuntimeError):
     """A simulation diverged or left its valid range; the message says which channel and when."""
+
+
+def exit_status(fn, *args, prog: str = "stage-sim") -> int:
+    """Run fn(*args): 0, or for bad input and unstable runs one line on stderr and exit status 2."""
+    import sys
+
+    try:
+        fn(*args)
+    except (ModelError, SimulationError) as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    return 0

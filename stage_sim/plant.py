@@ -56,13 +56,14 @@ class ModalPlant:
     B_eta: np.ndarray  # (n_eta, F) generalized forces per unit channel force
     S_eta: np.ndarray  # (S, n_eta) sensor readings per unit modal coordinate
     rigid_mass: np.ndarray  # (6, 6)
-    omegas: np.ndarray  # (n,) flexible natural frequencies (rad/s)
-    damping_ratio: float
+    omegas: np.ndarray  # (n,) flexible natural frequencies (rad/s), with the design's model_update
+    damping_ratio: float  # the design's default modal damping ratio
     mass: float
     sensor_names: tuple = ()  # (S,) row names of C_sensors
     force_names: tuple = ()  # (F,) column names of B
     motion_names: tuple = ()  # (6A,) row names of C_arrays
     coordinates: tuple = ()  # (n_eta,) names of eta
+    damping_ratios: np.ndarray = None  # (n,) per-mode damping ratios (model_update, else damping_ratio)
 
     @property
     def n_eta(self):
@@ -71,6 +72,18 @@ class ModalPlant:
     @property
     def nx(self):
         return self.A.shape[0]
+
+
+def updated_modes(omegas, design):
+    """(omegas, damping ratios) of the flexible modes after the design's model_update (measured
+    frequency scale factors and damping ratios of the first modes; the rest unchanged)."""
+    upd = design.model_update
+    n = len(omegas)
+    scale, zetas = np.ones(n), np.full(n, design.control.damping_ratio)
+    k, j = min(n, len(upd.frequency_scale)), min(n, len(upd.damping_ratios))
+    scale[:k] = upd.frequency_scale[:k]
+    zetas[:j] = upd.damping_ratios[:j]
+    return np.asarray(omegas) * scale, zetas
 
 
 def build_plant(model, design, hardware, n_modes=None):
@@ -87,7 +100,7 @@ def build_plant(model, design, hardware, n_modes=None):
     Phi_S = model.shape_at(spts)[:, :, : 6 + n]
     S_eta = np.einsum("pi,pij->pj", sdirs, Phi_S)
     Mrr = model.rigid_mass
-    omegas = model.omegas[:n]
+    omegas, zetas = updated_modes(model.omegas[:n], design)
     zeta = design.control.damping_ratio
     ne = 6 + n
     # mass-normalized accelerations: eta'' = Minv B F - K eta - C eta'
@@ -98,7 +111,7 @@ def build_plant(model, design, hardware, n_modes=None):
     A = np.zeros((nx, nx))
     A[:ne, ne:2 * ne] = np.eye(ne)
     A[ne + 6:2 * ne, 6:ne] = -np.diag(omegas**2)
-    A[ne + 6:2 * ne, ne + 6:2 * ne] = -np.diag(2 * zeta * omegas)
+    A[ne + 6:2 * ne, ne + 6:2 * ne] = -np.diag(2 * zetas * omegas)
     A[2 * ne:, :ne] = bandwidth[:, None] * S_eta
     A[2 * ne:, 2 * ne:] = -np.diag(bandwidth)
     B = np.zeros((nx, n_f))
@@ -116,7 +129,7 @@ def build_plant(model, design, hardware, n_modes=None):
     C_modal[:, :2 * ne] = np.eye(2 * ne)
     return ModalPlant(A, B, g, C_sensors, C_arrays, C_modal, C_raw, B_eta, S_eta, Mrr, omegas, zeta,
                       float(Mrr[0, 0]), sensor_names(design), force_names(design), motion_names(design),
-                      coordinate_names(n))
+                      coordinate_names(n), zetas)
 
 
 def zoh(A, B, dt):

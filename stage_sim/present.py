@@ -84,20 +84,21 @@ def write_table2(out_dir, rows):
 
 def json_text(data) -> str:
     """RFC 8259 JSON: NaN and +-inf become null (the schemas say where a value can be missing)."""
-    return json.dumps(_finite(data), indent=2) + "\n"
+    return json.dumps(jsonable(data), indent=2, allow_nan=False) + "\n"
 
 
-def _finite(v):
+def jsonable(v):
+    """Plain JSON types: arrays to nested lists, numpy scalars to Python, non-finite numbers to None."""
     import math
 
     import numpy as np
 
     if isinstance(v, dict):
-        return {str(k): _finite(x) for k, x in v.items()}
+        return {str(k): jsonable(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [_finite(x) for x in v]
+        return [jsonable(x) for x in v]
     if isinstance(v, np.ndarray):
-        return _finite(v.tolist())
+        return jsonable(v.tolist())
     if isinstance(v, (np.floating, float)):
         return float(v) if math.isfinite(v) else None
     if isinstance(v, np.integer):

@@ -21,8 +21,8 @@ def frequency_grid(blocks, n=1500):
     """Log grid to Nyquist, densified around every flexible resonance (peaks are 2 zeta w wide)."""
     nyq = np.pi / blocks.dt
     w = np.geomspace(2 * np.pi * 0.5, 0.999 * nyq, n)
-    zeta = blocks.plant.plant.damping_ratio
-    extra = [wr * (1 + zeta * f) for wr in blocks.plant.plant.omegas if wr < nyq
+    p = blocks.plant.plant
+    extra = [wr * (1 + zeta * f) for wr, zeta in zip(p.omegas, p.damping_ratios) if wr < nyq
              for f in (-3, -2, -1, -0.5, 0, 0.5, 1, 2, 3)]
     return np.unique(np.concatenate([w, np.clip(extra, w[0], w[-1])]))
 
