@@ -6,6 +6,8 @@ import json
 import sys
 import time
 
+import numpy as np
+
 from .errors import ModelError, exit_status
 from .paths import model_path
 
@@ -249,6 +251,79 @@ def cmd_playback(args):
 
 
 # ----------------------------------------------------------------------------------------------
+def cmd_frf(args):
+    """Measured FRF vs the model: overlay, resonance differences, modal fit, updated design, retune."""
+    from .config import load_design, load_hardware
+    from .control.loops import loop_blocks, loop_table
+    from .lab import frf as L
+    from .lab.update import apply, identify
+    from .pipeline import evaluate
+    from .present import loops_text, write_design
+
+    design, hardware = load_design(args.design), load_hardware(args.hardware)
+    for option, path, suffixes in (("--plot", args.plot, (".png",)), ("--update", args.update, (".toml",))):
+        if path:
+            _check_output(path, suffixes, option)
+    if args.update and not args.overwrite and __import__("pathlib").Path(args.update).exists():
+        raise ModelError("<command line>", "--update", args.update, "the file exists: choose another name or "
+                         "pass --overwrite")
+    ev = evaluate(design, hardware, progress=_progress)
+    measured = L.read_frf(args.measured, channels=ev.blocks.channels)
+    model = L.model_frf(ev.blocks, measured)
+    diff = L.compare(measured, model)
+    if args.plot:
+        L.plot_overlay(args.plot, measured, model, overwrite=True)
+        _progress(f"[frf] wrote {args.plot}")
+    _progress(f"[frf] fitting the flexible modes seen in {', '.join(measured.channels)} ...")
+    fits = {c: L.fit_modes(measured, c) for c in measured.channels}
+    model_fits = {c: L.fit_modes(model, c) for c in measured.channels}
+    model_hz = ev.blocks.plant.plant.omegas / (2 * np.pi)
+    ident = identify(fits, model_fits, model_hz)
+    data = {"design": design.name, "measured": str(args.measured), "compare": diff,
+            "modes": [{"mode": i + 1, "model_hz": float(ident.model_hz[i]),
+                       "measured_hz": float(ident.measured_hz[i]), "damping_ratio": float(ident.damping[i]),
+                       "channels": ident.channels[i]} for i in range(len(model_hz))]}
+    lines = [f"Measured {args.measured} against design '{design.name}' (decoupled plant P_kk per channel):"]
+    for ch, c in diff.items():
+        shifts = ", ".join(f"{m['model_hz']:.1f} -> {m['measured_hz']:.1f} Hz ({m['delta_percent']:+.1f} %, "
+                           f"{m['delta_db']:+.1f} dB)" for m in c["matched"]) or "no common resonance"
+        lines.append(f"  {ch:8s} resonances: {shifts}; largest deviation {c['max_deviation_db']:.1f} dB at "
+                     f"{c['max_deviation_hz']:.1f} Hz")
+    lines.append("  mode  model [Hz]  measured [Hz]  damping  seen in")
+    for i in np.flatnonzero(ident.matched):
+        lines.append(f"  {i + 1:4d}  {ident.model_hz[i]:10.1f}  {ident.measured_hz[i]:13.1f}  {ident.damping[i]:7.4f}"
+                     f"  {ident.channels[i]}")
+    lines.append(f"  ({int((~ident.matched).sum())} of {len(model_hz)} model modes not seen in the measurement: "
+                 "kept at the model's frequency and damping)")
+    updated = apply(design, ident, f"stage-sim frf {args.measured}")
+    if args.update:
+        write_design(args.update, updated, f"{design.name} updated from {args.measured} by `stage-sim frf`: "
+                     "[model_update] holds the identified\nfrequency scale factors and damping ratios. SI units.")
+        _progress(f"[frf] wrote {args.update}")
+        data["updated_design"] = str(args.update)
+    if args.retune:
+        upd = evaluate(updated, hardware, model=ev.model, stage=ev.stage, progress=_progress)
+        before = loop_table(updated, hardware, loop_blocks(updated, hardware, ev.model, ev.blocks.controllers))
+        before["design"] = f"{design.name}: nominal controllers on the updated plant"
+        upd.table["design"] = f"{design.name}: re-tuned on the updated plant"
+        data["before"], data["after"] = before, upd.table
+        lines += ["", loops_text([before, upd.table])]
+    _emit(args, data, "\n".join(lines))
+
+
+def cmd_export_controller(args):
+    from .config import load_design, load_hardware
+    from .lab.controller_export import controller_spec, write_all
+    from .pipeline import evaluate
+
+    design, hardware = load_design(args.design), load_hardware(args.hardware)
+    _check_output(f"{args.out}/stage_controller.json", (".json",), "--out")
+    ev = evaluate(design, hardware, progress=_progress)
+    files = write_all(args.out, controller_spec(ev.blocks, hardware, design), overwrite=args.overwrite)
+    _emit(args, {kind: str(p) for kind, p in files.items()}, "\n".join(f"{kind:7s} {p}" for kind, p in files.items()))
+
+
+# ----------------------------------------------------------------------------------------------
 def cmd_report(args):
     from .report import run_report
 
@@ -386,6 +461,39 @@ def build_parser():
     pb.add_argument("--mode", type=int, metavar="K", help="animate the K-th flexible mode of the design")
     _playback_options(pb)
     pb.set_defaults(func=cmd_playback)
+
+    fr = sub.add_parser("frf", help="measured FRF vs model: overlay, resonance shifts, modal fit, updated design",
+                        description="Read a measured frequency response of the levitated stage (CSV or MATLAB "
+                                    ".mat: per channel, the decoupled plant P_kk from the channel effort to the "
+                                    "decoupled reading; formats in stage_sim/lab/frf.py), compare it with the "
+                                    "design's model (resonance frequencies and peaks), fit the flexible modes "
+                                    "(least squares, frequencies and damping ratios), and optionally write the "
+                                    "design with those corrections ([model_update]) and re-tune its loops.")
+    fr.add_argument("measured", help="measured FRF file (.csv or .mat)")
+    fr.add_argument("--design", required=True, help="the design the measurement is of")
+    fr.add_argument("--hardware", default=HARDWARE, help="hardware file (default: the shipped models/hardware.toml)")
+    fr.add_argument("--plot", metavar="PNG", help="Bode overlay of measurement and model per channel (coherence "
+                    "shaded)")
+    fr.add_argument("--update", metavar="TOML", help="write the design with the identified [model_update] here")
+    fr.add_argument("--overwrite", action="store_true", help="allow --update to replace an existing file")
+    fr.add_argument("--retune", action="store_true", help="re-tune the loops on the updated plant and show the "
+                    "margins before (nominal controllers) and after")
+    fr.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    fr.set_defaults(func=cmd_frf)
+
+    ec = sub.add_parser("export-controller", help="write the tuned controller for a real-time target (JSON, C99, .mat)",
+                        description="Tune the design's loops and write what the real-time loop needs at the "
+                                    "sampling rate: T_y, the SISO controllers as second-order sections, T_u, "
+                                    "feedforward gains, commutation parameters and sensor scalings, as "
+                                    "stage_controller.json (schema in stage_sim/lab/controller_export.py), "
+                                    "stage_controller.h/.c (dependency-free C99: init/step, no allocation) and "
+                                    "stage_controller.mat (MATLAB/Simulink state spaces).")
+    ec.add_argument("design", help="stage design file")
+    ec.add_argument("--hardware", default=HARDWARE, help="hardware file (default: the shipped models/hardware.toml)")
+    ec.add_argument("--out", required=True, help="output folder")
+    ec.add_argument("--overwrite", action="store_true", help="replace existing files that differ")
+    ec.add_argument("--json", action="store_true", help="print the written files as JSON")
+    ec.set_defaults(func=cmd_export_controller)
 
     rp = sub.add_parser("report", help="the main job (make demo): co-design, loops, step and scan scenarios, "
                         "out/report.md",

@@ -88,11 +88,17 @@ def json_text(data) -> str:
 
 
 def jsonable(v):
-    """Plain JSON types: arrays to nested lists, numpy scalars to Python, non-finite numbers to None."""
+    """Plain JSON types: dataclasses to dicts, arrays to nested lists, numpy scalars to Python,
+    non-finite numbers to None."""
+    import dataclasses
     import math
 
     import numpy as np
 
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return jsonable(dataclasses.asdict(v))
+    if isinstance(v, complex):
+        return {"re": jsonable(v.real), "im": jsonable(v.imag)}
     if isinstance(v, dict):
         return {str(k): jsonable(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
