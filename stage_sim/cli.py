@@ -52,6 +52,13 @@ def cmd_modes(args):
     from .geometry import build_stage
 
     design = load_design(args.design)
+    for path in args.export or []:
+        _check_output(path, (".vtu", ".inp"), "--export")
+    for option, path, suffixes in (("--stl", args.stl, (".stl",)), ("--plot", args.plot, (".png",))):
+        if path:
+            _check_output(path, suffixes, option)
+    if isinstance(args.n_modes, int) and not 1 <= args.n_modes <= 200:
+        raise ModelError("<command line>", "--n-modes", args.n_modes, "allowed range [1, 200]")
     t0 = time.perf_counter()
     stage = build_stage(design)
     _progress(f"[modes] {design.name}: solid and shell mesh built; solving {args.n_modes} free-free modes ...")
@@ -186,6 +193,7 @@ def cmd_simulate(args):
         raise ModelError("<command line>", "--design", names, "the designs need distinct names (output files "
                          "are named <scenario>_<design name>)")
     _check_output(f"{args.out}/{settings.name}.png", (".png",), "--out")
+    _precheck_scenario(settings, designs, hardware)
     if args.meshcat:
         from .viz.meshcat_view import check_port
 
@@ -200,9 +208,27 @@ def cmd_simulate(args):
                       f"({ev['periods']} periods)")
         for ev in m.get("sensor_out_of_range", []):
             _progress(f"[{settings.name}] {name}: sensor {ev['sensor']} out of range at t = {ev['first_s']:.4f} s")
+        for ev in m.get("outside_travel", []):
+            _progress(f"[{settings.name}] {name}: warning: {ev['array']} went {ev['beyond_m'] * 1e3:.2f} mm beyond "
+                      f"its travel (t = {ev['t_s']:.3f} s)")
     _emit(args, results, metrics_table(results))
     if args.meshcat:
         _playback_log(f"{args.out}/{settings.name}_{names[-1]}.npz", args)
+
+
+def _precheck_scenario(settings, designs, hardware):
+    """Before any tuning: the moves fit the duration and keep every array off the stator (warnings for
+    leaving the travel), for each design."""
+    from .control.decoupling import channel_names
+    from .setpoints import profile_from_settings
+    from .simulate import check_setpoint
+
+    for d in designs:
+        profile = profile_from_settings(settings, channel_names(d), hardware.sampling.period)
+        for w in check_setpoint(d, hardware, profile, settings.name):
+            _progress(f"[{settings.name}] {d.name}: warning: the setpoint takes {w['array']} {w['beyond_m'] * 1e3:.2f} mm "
+                      f"beyond its +-{w['travel_m'] / 2 * 1e3:.2f} mm travel (t = {w['t_s']:.3f} s): the force "
+                      "model is the clipped infinite-array field there")
 
 
 def _playback_log(path, args):

@@ -375,8 +375,10 @@ class ScenarioSettings:
     noise: bool = param("sensor noise (seeded)", default=True)
     quantization: bool = param("sensor resolution and measuring range", default=True)
     seed: int = param("noise seed", "", 0, 2**31 - 1, default=0)
-    settling_band: float = param("|error| below which a channel counts as settled", "m", 0.0, 1e-3, lo_open=True,
-                                 default=1e-6)
+    settling_factor: float = param("settling band as a multiple of the channel's noise floor (the RMS error "
+                                   "over the window's last quiet_time)", "", 1.0, 100.0, default=5.0)
+    quiet_time: float = param("the end of each move's window over which final value and noise floor are taken",
+                              "s", 0.0, 1.0, lo_open=True, default=0.01)
     moves: tuple[Move, ...] = param("point-to-point moves", default=())
     scan: Scan | None = param("a constant-velocity scan", default=None)
     path: str = param("the file this was read from", derived=True, default="<memory>")
@@ -385,9 +387,15 @@ class ScenarioSettings:
         check_name(self.name, file, "name")
         if not self.moves and self.scan is None:
             raise ModelError(file, "moves", [], "a scenario needs at least one [[moves]] entry or a [scan] table")
+        starts = sorted([m.start for m in self.moves] + ([self.scan.start] if self.scan else []) + [self.duration])
         for i, m in enumerate(self.moves):
             if m.start > self.duration:
                 raise ModelError(file, f"moves[{i}].start", m.start, f"must be <= duration = {self.duration:g} s")
+            room = min(s for s in starts if s > m.start) - m.start if any(s > m.start for s in starts) else 0.0
+            if room <= 2 * self.quiet_time:
+                raise ModelError(file, f"moves[{i}].start", m.start,
+                                 f"leaves {room:g} s to the next move or the end; needs more than 2 x quiet_time = "
+                                 f"{2 * self.quiet_time:g} s to measure its settling")
         if self.scan is not None and self.scan.start > self.duration:
             raise ModelError(file, "scan.start", self.scan.start, f"must be <= duration = {self.duration:g} s")
 

@@ -17,12 +17,23 @@ class SimulationError(RuntimeError):
 
 
 def exit_status(fn, *args, prog: str = "stage-sim") -> int:
-    """Run fn(*args): 0, or for bad input and unstable runs one line on stderr and exit status 2."""
+    """Run fn(*args): 0; for bad input and unstable runs one line on stderr and exit status 2; on
+    Ctrl-C or SIGTERM a line and 130 (outputs are written as complete sets, so nothing partial remains)."""
+    import signal
     import sys
 
+    def terminate(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, terminate)
     try:
         fn(*args)
     except (ModelError, SimulationError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted; results of the unfinished step were not written", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     return 0

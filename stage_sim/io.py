@@ -1,6 +1,7 @@
 """Atomic file output: a result appears complete or not at all, and never clobbers a file half-way."""
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 from pathlib import Path
@@ -39,6 +40,24 @@ def write_npz(path, compressed=False, **arrays):
             save(f, **arrays)
 
     atomic_write(path, write)
+
+
+@contextlib.contextmanager
+def output_set(out_dir):
+    """Write a run's files into a hidden folder inside `out_dir`, then move them into place together
+    (os.replace each, all after the last one is complete); on any error or interrupt nothing is moved
+    and the folder is removed: a user never finds an npz without its CSV and JSON."""
+    import shutil
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".partial-", dir=out))
+    try:
+        yield tmp
+        for f in sorted(tmp.iterdir()):
+            os.replace(f, out / f.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def process_pool(workers):

@@ -151,12 +151,17 @@ def metrics_table(results):
         lines.append(f"{label:38s}" + "".join(f"  {v:>14s}" for v in vals))
 
     first = results[names[0]]
-    for ch, r in first["channels"].items():
-        if "settling_time" in r or ch in (first.get("scan") or {}).get("channel", ""):
-            row(f"{ch}: peak tracking error [um]", lambda m, c=ch: f"{m['channels'][c]['peak_error'] * 1e6:.3f}")
-            row(f"{ch}: RMS tracking error [um]", lambda m, c=ch: f"{m['channels'][c]['rms_error'] * 1e6:.3f}")
-            if "settling_time" in r:
-                row(f"{ch}: settling time [ms]", lambda m, c=ch: f"{m['channels'][c]['settling_time'] * 1e3:.2f}")
+    scan_channel = (first.get("scan") or {}).get("channel")
+    moved = list(dict.fromkeys([m["channel"] for m in first.get("moves", [])] + ([scan_channel] if scan_channel else [])))
+    for ch in moved:
+        row(f"{ch}: peak tracking error [um]", lambda m, c=ch: f"{m['channels'][c]['peak_error'] * 1e6:.3f}")
+        row(f"{ch}: RMS tracking error [um]", lambda m, c=ch: f"{m['channels'][c]['rms_error'] * 1e6:.3f}")
+    for i, mv in enumerate(first.get("moves", [])):
+        row(f"move {i + 1} ({mv['channel']}): settling time [ms]",
+            lambda m, i=i: "not settled" if m["moves"][i]["settling_time_s"] is None
+            or m["moves"][i]["settling_time_s"] != m["moves"][i]["settling_time_s"]
+            else f"{m['moves'][i]['settling_time_s'] * 1e3:.2f}")
+        row(f"move {i + 1} ({mv['channel']}): settling band [nm]", lambda m, i=i: f"{m['moves'][i]['band'] * 1e9:.1f}")
     for ch in ("z", "theta_x", "theta_y"):
         row(f"{ch}: RMS tracking error [um or urad]", lambda m, c=ch: f"{m['channels'][c]['rms_error'] * 1e6:.3f}")
     if first.get("scan"):

@@ -150,6 +150,8 @@ def _convert(tp, value, s: Spec, file, key):
         item = args[1]
         if not isinstance(value, dict):
             raise ModelError(file, key, value, "expected a table of named entries")
+        if not value:
+            raise ModelError(file, key, value, "expected at least one named entry")
         return {name: _convert(item, v, s, file, _join(key, name)) for name, v in value.items()}
     if _is_schema(tp):
         return load_table(tp, value, file, key)
@@ -167,7 +169,7 @@ def load_table(cls, data, file, key: str = "", context: dict | None = None):
         kind = data.get(kind_key, MISSING)
         if kind is MISSING:
             raise ModelError(file, _join(key, kind_key), None, f"missing; one of {sorted(kinds)}")
-        if kind not in kinds:
+        if not isinstance(kind, str) or kind not in kinds:
             raise ModelError(file, _join(key, kind_key), kind, f"one of {sorted(kinds)}")
         cls = kinds[kind]
     hints = typing.get_type_hints(cls)

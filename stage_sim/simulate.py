@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from pydrake.systems.analysis import Simulator, SimulatorStatus
 from pydrake.systems.framework import EventStatus
 
 from .diagram import Scenario, build_closed_loop, feedforward
-from .errors import SimulationError
+from .errors import ModelError, SimulationError
 
 # |true tracking error| beyond which a loop counts as unstable: translations (m), rotations (rad), and the
 # flexible deflection at any sensor (m)
@@ -65,7 +66,9 @@ class SimulationLog:
 
     @property
     def real_time_factor(self):
-        return (self.t[-1] - self.t[0]) / self.wall_time if self.wall_time > 0 else np.inf
+        """Simulated / wall time after the first step (which loads or compiles the kernels: first_step_s)."""
+        simulated = self.info.get("simulated_s", self.t[-1] - self.t[0])
+        return simulated / self.wall_time if self.wall_time > 0 else np.inf
 
     @property
     def n_c(self):
@@ -185,9 +188,61 @@ def _divergence(eta, reference, blocks):
     return None
 
 
+def envelope(design, hardware, t, motion):
+    """(collisions, travel) of array motions (T, 6A) (the array_motion signal names' order): the first
+    instant each array's magnet-to-winding gap reaches zero, and each array's largest thrust-axis
+    excursion beyond the travel over which every coil leg stays under it (magnetics.Motor.travel)."""
+    from .instruments import array_names, motion_indices
+    from .magnetics import build_motor
+
+    motor = build_motor(design, hardware)
+    pos, vert = motion_indices(design)
+    gaps = motor.nominal_gap + motion[:, vert]
+    collisions, travel = [], []
+    for a, name in enumerate(array_names(design)):
+        hit = np.flatnonzero(gaps[:, a] <= 0.0)
+        if len(hit):
+            collisions.append({"array": name, "t_s": float(t[hit[0]]), "gap_m": float(gaps[hit[0], a])})
+        excess = np.abs(motion[:, pos[a]]).max() - motor.travel / 2
+        if excess > 0:
+            travel.append({"array": name, "beyond_m": float(excess), "travel_m": float(motor.travel),
+                           "t_s": float(t[np.argmax(np.abs(motion[:, pos[a]]))])})
+    return collisions, travel
+
+
+def check_setpoint(design, hardware, profile, name):
+    """Before any simulation: a setpoint that drives a magnet array into the stator is bad input
+    (ModelError naming the array, the time and the smallest gap); one leaving the motors' travel is
+    returned as warnings. Rigid-body kinematics of the array centres about the stage origin (small
+    angles: d = r + theta x p); the simulated motion is checked exactly after the run."""
+    from .instruments import array_points
+
+    if profile is None:
+        return []
+    r = np.zeros((len(profile.position), 6))
+    n = min(6, profile.position.shape[1])
+    r[:, :n] = profile.position[:, :n]
+    p = array_points(design)
+    disp = r[:, None, :3] + np.cross(r[:, None, 3:], p[None])  # (T, A, 3)
+    motion = np.concatenate([disp.reshape(len(r), -1), np.zeros_like(disp.reshape(len(r), -1))], axis=1)
+    collisions, travel = envelope(design, hardware, profile.times, motion)
+    if collisions:
+        from .instruments import motion_indices
+        from .magnetics import build_motor
+
+        gap0 = build_motor(design, hardware).nominal_gap
+        gaps = gap0 + motion[:, motion_indices(design)[1]]
+        k, a = np.unravel_index(np.argmin(gaps), gaps.shape)
+        raise ModelError(f"<scenario {name}>", "moves", f"{design.arrays[a].name} gap {gaps[k, a] * 1e3:.2f} mm at "
+                         f"t = {profile.times[k]:.4f} s", f"the setpoint drives {design.arrays[a].name} into the "
+                         f"stator (nominal gap {gap0 * 1e3:g} mm): keep z and tilt moves inside the gap")
+    return travel
+
+
 def run(design, hardware, scenario: Scenario, blocks, progress=None) -> SimulationLog:
     """Simulate the tuned `blocks` (control.loops.LoopBlocks); returns a SimulationLog (signals sampled
     every controller period)."""
+    warnings = check_setpoint(design, hardware, scenario.profile, scenario.name)
     diagram, logs, info = build_closed_loop(design, hardware, scenario, blocks)
     sim = Simulator(diagram)
     context = sim.get_mutable_context()
@@ -206,8 +261,11 @@ def run(design, hardware, scenario: Scenario, blocks, progress=None) -> Simulati
     sim.set_monitor(monitor)
     sim.Initialize()
     profile = info["profile"]
+    t_first = time.perf_counter()
+    sim.AdvanceTo(blocks.dt)  # the first step loads (or compiles) the numba kernels: timed apart
+    first_step = time.perf_counter() - t_first
     t0 = time.perf_counter()
-    t = 0.0
+    t = blocks.dt
     while t < scenario.duration - 1e-12:
         t = min(t + CHECK_PERIOD, scenario.duration)
         status = sim.AdvanceTo(t)
@@ -236,8 +294,16 @@ def run(design, hardware, scenario: Scenario, blocks, progress=None) -> Simulati
     for name, arr in raw.items():
         if not np.all(np.isfinite(arr)):
             raise SimulationError(f"{scenario.name} on {design.name}: non-finite values in '{name}'")
-    return SimulationLog(design.path, scenario.name, blocks.channels, times, _groups(raw, info), wall,
-                         {"profile": profile, "blocks": blocks, "sensors": info["sensors"], "diagram": diagram})
+    groups = _groups(raw, info)
+    collisions, travel = envelope(design, hardware, times, groups["array_motion"].data)
+    if collisions:
+        c = collisions[0]
+        raise SimulationError(f"{scenario.name} on {design.name}: {c['array']} touched the stator at t = "
+                              f"{c['t_s']:.4f} s (gap {c['gap_m'] * 1e3:.3f} mm); no results written")
+    return SimulationLog(design.path, scenario.name, blocks.channels, times, groups, wall,
+                         {"profile": profile, "blocks": blocks, "sensors": info["sensors"], "diagram": diagram,
+                          "first_step_s": first_step, "simulated_s": scenario.duration - blocks.dt,
+                          "outside_travel": travel or warnings})
 
 
 # ----------------------------------------------------------------------------------------------
@@ -253,14 +319,41 @@ def moving_stats(e, n):
     return ma, np.sqrt(var)
 
 
-def settling_time(t, e, t_from, band):
-    """First time after t_from from which |e| stays below band (s after t_from); nan if never."""
-    idx = np.flatnonzero(t >= t_from)
-    outside = np.flatnonzero(np.abs(e[idx]) >= band)
-    if len(outside) == 0:
-        return 0.0
-    last = idx[outside[-1]]
-    return float(t[last + 1] - t_from) if last + 1 < len(t) else float("nan")
+def settling_time(t, e, t_from, t_to, factor, quiet):
+    """Settling of one move: (settling time after t_from (s), band, noise floor); nan if not settled.
+
+    Over the window [t_from, t_to) (the move's end to the next move or the end of the run) a straight
+    line is fitted to the error over its last `quiet` seconds: the final value is the line's mean, the
+    noise floor the RMS of the residual, the band `factor` times the floor. The channel has settled from
+    the first instant after which |e - final| stays inside the band for the rest of the window; it has not
+    (nan) if it still drifts (the line moves by more than the band over the quiet time) or leaves the band
+    during the quiet tail."""
+    window = (t >= t_from) & (t < t_to)
+    tw, ew = t[window], e[window]
+    tail = tw >= tw[-1] - quiet
+    slope, offset = np.polyfit(tw[tail] - tw[-1], ew[tail], 1)
+    final = float(np.mean(ew[tail]))
+    floor = float(np.sqrt(np.mean((ew[tail] - (offset + slope * (tw[tail] - tw[-1]))) ** 2)))
+    band = factor * floor
+    outside = np.flatnonzero(np.abs(ew - final) > band)
+    if abs(slope) * quiet > band or (len(outside) and tw[outside[-1]] >= tw[-1] - quiet):
+        return float("nan"), band, floor
+    return (0.0 if len(outside) == 0 else float(tw[outside[-1] + 1] - t_from)), band, floor
+
+
+def move_windows(settings, profile, channels):
+    """[(channel, start, end of motion, end of window)] of the scenario's moves (s)."""
+    ends = []
+    for m in settings.moves:
+        k = channels.index(m.channel)
+        moving = np.flatnonzero(np.abs(np.gradient(profile.position[:, k], profile.dt)) > 1e-12)
+        ends.append((m.channel, m.start, float(profile.times[moving[-1]]) if len(moving) else m.start))
+    starts = sorted([m.start for m in settings.moves] + ([settings.scan.start] if settings.scan else []))
+    out = []
+    for channel, start, end in ends:
+        later = [s for s in starts if s > start]
+        out.append((channel, start, end, min(later) if later else settings.duration))
+    return out
 
 
 def servo_metrics(log, settings):
@@ -269,20 +362,18 @@ def servo_metrics(log, settings):
     blocks = log.info["blocks"]
     profile = log.info["profile"]
     out = {"design": log.design, "scenario": log.scenario, "real_time_factor": log.real_time_factor,
+           "first_step_s": log.info.get("first_step_s"), "outside_travel": log.info.get("outside_travel", []),
            "channels": {}}
-    moved_end = {}
-    for m in settings.moves:
-        k = ch.index(m.channel)
-        vel = profile.position[:, k]
-        active = np.flatnonzero(np.abs(np.gradient(vel, profile.dt)) > 1e-9)
-        moved_end[m.channel] = profile.times[active[-1]] if len(active) else m.start
     for k, name in enumerate(ch):
-        row = {"peak_error": float(np.abs(e[:, k]).max()), "rms_error": float(np.sqrt(np.mean(e[:, k] ** 2))),
-               "rms_measured_error": float(np.sqrt(np.mean(log.measured_error[:, k] ** 2)))}
-        if name in moved_end:
-            row["settling_time"] = settling_time(t, e[:, k] - np.median(e[-50:, k]), moved_end[name],
-                                                 settings.settling_band)
-        out["channels"][name] = row
+        out["channels"][name] = {"peak_error": float(np.abs(e[:, k]).max()),
+                                 "rms_error": float(np.sqrt(np.mean(e[:, k] ** 2))),
+                                 "rms_measured_error": float(np.sqrt(np.mean(log.measured_error[:, k] ** 2)))}
+    out["moves"] = []
+    for channel, start, end, stop in move_windows(settings, profile, ch):
+        st, band, floor = settling_time(t, e[:, ch.index(channel)], end, stop, settings.settling_factor,
+                                        settings.quiet_time)
+        out["moves"].append({"channel": channel, "start_s": start, "motion_end_s": end, "window_end_s": stop,
+                             "settling_time_s": st, "band": band, "noise_floor": floor})
     if settings.scan is not None:
         lab = profile.labels
         n = max(2, int(round(lab["exposure_time"] / profile.dt)))
@@ -318,11 +409,9 @@ def servo_metrics(log, settings):
 
 
 def save_run(log, metrics, out_dir, tag):
-    """Write OUT/TAG.npz (every signal group with its names, modal coordinates for playback), TAG.csv
-    (time, reference and true error per channel, the force channels; named columns) and
-    TAG_metrics.json, atomically; returns the paths."""
-    from pathlib import Path
-
+    """Write OUT/TAG.npz (every signal group with its names, modal coordinates for playback, the design
+    file's sha256), TAG.csv (time, reference and true error per channel, the force channels; named
+    columns) and TAG_metrics.json, atomically; returns the paths."""
     from .io import write_npz, write_text
     from .present import json_text
 
@@ -333,8 +422,8 @@ def save_run(log, metrics, out_dir, tag):
         data[f"signal_{group}"] = sig.data
         data[f"names_{group}"] = np.array(sig.names)
     data.update(t=log.t, q=log.modal[:, :log.info["blocks"].plant.plant.n_eta], channels=np.array(log.channels),
-                design=np.array(str(Path(log.design).resolve())), scenario=np.array(log.scenario),
-                metrics=np.array(json_text(metrics)))
+                design=np.array(str(Path(log.design).resolve())), design_sha256=np.array(file_hash(log.design)),
+                scenario=np.array(log.scenario), metrics=np.array(json_text(metrics)))
     write_npz(npz, compressed=True, **data)
     forces = log.signals["forces"]
     header = (["t_s"] + [f"ref_{c}" for c in log.channels] + [f"error_{c}" for c in log.channels]
@@ -346,16 +435,32 @@ def save_run(log, metrics, out_dir, tag):
     return npz, out / f"{tag}.csv", out / f"{tag}_metrics.json"
 
 
-def load_log(path):
-    """(design path, t, q) of a saved run (save_run), for playback."""
-    from .errors import ModelError
+def file_hash(path) -> str:
+    """sha256 of a file's bytes ("" if it cannot be read)."""
+    import hashlib
 
     try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return ""
+
+
+def load_log(path):
+    """(design path, t, q) of a saved run (save_run), for playback; refused if the design file changed
+    since the run (its sha256 is stored in the log) or the file is not a complete log."""
+    try:
         with np.load(path, allow_pickle=False) as z:
-            return str(z["design"]), z["t"], z["q"]
+            design, t, q, digest = str(z["design"]), z["t"], z["q"], str(z["design_sha256"])
     except Exception as exc:  # noqa: BLE001 - any unreadable file (truncated zip, wrong content) is bad input
         raise ModelError(path, "<file>", str(path),
                          f"not a stage-sim simulation log (.npz from save_run): {type(exc).__name__}: {exc}") from None
+    if t.ndim != 1 or q.ndim != 2 or len(t) != len(q) or not np.all(np.isfinite(q)):
+        raise ModelError(path, "q", f"shape {q.shape}, t {t.shape}", "a log's modal coordinates (T, n) with T times")
+    now = file_hash(design)
+    if now != digest:
+        raise ModelError(path, "design_sha256", digest[:12], f"the design file {design} "
+                         + ("is gone" if not now else f"changed since the run (now {now[:12]}): re-run the scenario"))
+    return design, t, q
 
 
 def plot_data(log, name):
@@ -380,27 +485,26 @@ def scenario_from_settings(settings, blocks, structure="blocks", disturbance=Non
 def run_scenario(settings, evaluations, hardware, out_dir, progress=None, structure="blocks"):
     """Run a scenario settings file on each evaluated design (pipeline.Evaluation, distinct names); save
     npz/CSV/metrics per design and one PNG; returns {name: metrics}."""
-    from pathlib import Path
-
     from .viz.figures import plot_run
 
     names = [ev.design.name for ev in evaluations]
     if len(set(names)) != len(names):
-        from .errors import ModelError
-
         raise ModelError(evaluations[0].design.path, "name", names, "designs run together need distinct names "
                          "(their output files are named by them)")
+    from .io import output_set
+
     results, curves = {}, []
-    for ev in evaluations:
-        design, blocks = ev.design, ev.blocks
-        scenario = scenario_from_settings(settings, blocks, structure)
-        if progress:
-            progress(f"[{settings.name}] {design.name}: simulating {settings.duration:.3f} s at "
-                     f"{1 / blocks.dt:.0f} Hz ({settings.actuators} actuators) ...")
-        log = run(design, hardware, scenario, blocks)
-        metrics = servo_metrics(log, settings)
-        save_run(log, metrics, out_dir, f"{settings.name}_{design.name}")
-        results[design.name] = metrics
-        curves.append(plot_data(log, design.name))
-    plot_run(Path(out_dir) / f"{settings.name}.png", curves, f"{settings.name}: " + " vs ".join(results))
+    with output_set(out_dir) as tmp:  # every file of the run appears together, or none
+        for ev in evaluations:
+            design, blocks = ev.design, ev.blocks
+            scenario = scenario_from_settings(settings, blocks, structure)
+            if progress:
+                progress(f"[{settings.name}] {design.name}: simulating {settings.duration:.3f} s at "
+                         f"{1 / blocks.dt:.0f} Hz ({settings.actuators} actuators) ...")
+            log = run(design, hardware, scenario, blocks)
+            metrics = servo_metrics(log, settings)
+            save_run(log, metrics, tmp, f"{settings.name}_{design.name}")
+            results[design.name] = metrics
+            curves.append(plot_data(log, design.name))
+        plot_run(Path(tmp) / f"{settings.name}.png", curves, f"{settings.name}: " + " vs ".join(results))
     return results

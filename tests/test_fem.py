@@ -122,11 +122,18 @@ def test_mesh_convergence(which, request):
           f"change {np.round(change * 100, 3)} %, in-plane order p = {np.round(p, 2)}")
 
 
-def test_cache_is_keyed_by_inputs(proposed_stage, proposed_design, tmp_path, monkeypatch):
+def test_cache_is_keyed_by_inputs(proposed_stage, proposed_design, tmp_path):
     """A changed design never reuses a cached result."""
-    import stage_sim.fem.modal as modal
+    from stage_sim.paths import set_cache_dir
 
-    monkeypatch.setattr(modal, "CACHE_DIR", tmp_path)
+    set_cache_dir(tmp_path)
+    try:
+        _check_cache_keys(proposed_stage, proposed_design, tmp_path)
+    finally:
+        set_cache_dir(None)
+
+
+def _check_cache_keys(proposed_stage, proposed_design, tmp_path):
     a = modal_analysis(proposed_stage, 4)
     assert len(list(tmp_path.rglob("*.npz"))) == 1
     b = modal_analysis(proposed_stage, 4)

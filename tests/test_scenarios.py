@@ -15,7 +15,7 @@ actuators = "nonlinear"
 noise = true
 quantization = true
 seed = 3
-settling_band = 0.5e-6
+settling_factor = 5.0
 
 [[moves]]
 channel = "z"
@@ -47,7 +47,9 @@ def test_step_script_runs_and_saves(tmp_path):
     assert (out / "short_step.png").is_file()
     metrics = json.loads((out / "short_step_proposed_metrics.json").read_text())
     z = metrics["channels"]["z"]
-    assert z["settling_time"] < 0.03 and z["peak_error"] < 5e-6
+    move = metrics["moves"][0]
+    assert move["channel"] == "z" and 0.0 <= move["settling_time_s"] < 0.03 and z["peak_error"] < 5e-6
+    assert move["band"] == pytest.approx(5 * move["noise_floor"]) and 0 < move["noise_floor"] < 1e-6
     assert metrics["saturation_events"] == [] and metrics["sensor_out_of_range"] == []
     assert "array_1.vertical_N" in (out / "short_step_proposed.csv").read_text().splitlines()[0]
     from stage_sim.simulate import load_log
@@ -102,6 +104,23 @@ def test_capacitive_sensor_kind_end_to_end(tmp_path, capsys):
     with np.load(tmp_path / "short_step_capacitive.npz") as z:
         readings = z["signal_measurements"][:, list(z["names_measurements"]).index("z1")]
     assert np.all(np.abs(readings / 10e-9 - np.round(readings / 10e-9)) < 1e-6)  # quantized to 10 nm
+
+
+def test_settling_time_known_answer():
+    """e = A exp(-(t - t0)/tau) plus a +-sigma square wave (RMS sigma): the floor is sigma, the band
+    k sigma, and |e| last leaves the band where A exp(-t/tau) + sigma = k sigma, at tau ln(A / ((k - 1)
+    sigma)) (to one sample); a run that has not settled by the quiet tail is nan."""
+    from stage_sim.simulate import settling_time
+
+    dt, tau, A, sigma, k = 1e-4, 2e-3, 1e-5, 1e-8, 5.0
+    t = np.arange(0, 0.1, dt)
+    noise = sigma * np.where(np.arange(len(t)) % 2, 1.0, -1.0)
+    e = np.where(t >= 0.02, A * np.exp(-(t - 0.02) / tau), 0.0) + noise
+    st, band, floor = settling_time(t, e, 0.02, 0.1, k, 0.01)
+    assert floor == pytest.approx(sigma, rel=1e-3) and band == pytest.approx(k * sigma, rel=1e-3)
+    assert st == pytest.approx(tau * np.log(A / ((k - 1) * sigma)), abs=1.5 * dt)
+    slow = np.where(t >= 0.02, A * np.exp(-(t - 0.02) / 0.5), 0.0) + noise  # still drifting at the end
+    assert np.isnan(settling_time(t, slow, 0.02, 0.1, k, 0.01)[0])
 
 
 def test_moving_statistics():

@@ -30,23 +30,23 @@ def channel_names(design) -> tuple[str, ...]:
 
 
 def check_rank(matrix, channels, names, what, design) -> None:
-    """ModelError if the columns of `matrix` (one per channel, after scaling each to unit norm) are
-    rank deficient or worse conditioned than CONDITION_LIMIT; names the worst-determined channel."""
+    """ModelError if the columns of `matrix` (one per channel, each scaled to unit norm) are rank
+    deficient or worse conditioned than CONDITION_LIMIT; names the channels that cannot be told apart
+    (those in the weakest combination) and the sensors or force channels that see them."""
+    key = "sensors" if what == "sensors" else "arrays"
     norms = np.linalg.norm(matrix, axis=0)
-    for k, n in enumerate(norms):
-        if n == 0.0:
-            raise ModelError(design.path, "sensors" if what == "sensors" else "arrays", channels[k],
-                             f"channel '{channels[k]}' is not {'seen by any of the sensors' if what == 'sensors' else 'driven by any force channel'} "
-                             f"{list(names)}")
-    scaled = matrix / norms
-    _, s, vt = np.linalg.svd(scaled, full_matrices=False)
+    blind = [channels[k] for k, n in enumerate(norms) if n == 0.0]
+    if blind:
+        raise ModelError(design.path, key, blind, f"channel(s) {blind} are not {'seen by any of the sensors' if what == 'sensors' else 'driven by any force channel'} {list(names)}")
+    _, s, vt = np.linalg.svd(matrix / norms, full_matrices=False)
     if s[-1] < s[0] / CONDITION_LIMIT:
-        k = int(np.argmax(np.abs(vt[-1])))
-        used = [names[i] for i in np.flatnonzero(np.abs(matrix[:, k]) > 1e-12 * norms[k])]
-        raise ModelError(design.path, "sensors" if what == "sensors" else "arrays", channels[k],
-                         f"the {what} {list(names)} cannot separate channel '{channels[k]}' from the others "
-                         f"(condition number {s[0] / max(s[-1], 1e-300):.3g} > {CONDITION_LIMIT:g}; it is "
-                         f"seen through {used}): move or add {what}")
+        weak = np.abs(vt[-1])
+        involved = [channels[k] for k in np.flatnonzero(weak > 0.1 * weak.max())]
+        used = [names[i] for i in np.flatnonzero(np.abs(matrix[:, np.abs(vt[-1]) > 0.1 * weak.max()]).sum(axis=1) > 0)]
+        raise ModelError(design.path, key, involved,
+                         f"the {what} cannot tell the channels {involved} apart (condition number "
+                         f"{s[0] / max(s[-1], 1e-300):.3g} > {CONDITION_LIMIT:g}; they are seen through {used}): "
+                         f"move or add {what}")
 
 
 def decoupling(plant, design) -> tuple[np.ndarray, np.ndarray]:

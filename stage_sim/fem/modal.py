@@ -3,22 +3,51 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
+import numbers
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.linalg import LinearOperator, eigsh, splu
+from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigsh, splu
 
+from .. import paths
+from ..errors import ModelError, SimulationError
 from ..io import atomic_write
 from .assembly import assemble, stage_matrices
 from .shell import Layer, laminate, stack_sections
 
 RIGID_DOF_NAMES = ("x", "y", "z", "theta_x", "theta_y", "theta_z")
-SHIFT = -(2 * np.pi * 1.0) ** 2  # shift-invert point (rad/s)^2: K - SHIFT*M is positive definite
 EIGEN_TOL = 1e-10  # ARPACK relative accuracy of the Ritz values
-CACHE_DIR = Path(os.environ.get("STAGE_SIM_CACHE", Path(__file__).resolve().parents[2] / ".cache"))
+# Shift-invert point sigma = -min(SHIFT_FLOOR eps r_max, SHIFT_SOFT r_min), r = diag(K) / diag(M) (the
+# problem's own scales, so with every modulus or density scaled by a factor the solver does the same steps).
+# r_max is the scale of the largest eigenvalues and eps r_max the round-off level of the six zero (rigid)
+# ones: a shift well above it keeps the LU of K - sigma M accurate (on the stage meshes the flexible
+# eigenvalues agree to 1e-10 for shifts 1e2 to 1e5 times eps r_max; at 1e1 times they are off by 1e-6).
+# It also has to stay well below the first flexible eigenvalue (2000x the shift on the default mesh).
+# When one part is far softer (or heavier) than the stiffest one, the first flexible eigenvalue follows
+# that part, r_min: the lowest flexible eigenvalue is ~1e-7 r_min on the stage meshes, so the shift is
+# capped at SHIFT_SOFT r_min. Shifts that still lie above the spectrum are corrected (solve_modes).
+SHIFT_FLOOR = 1e3
+SHIFT_SOFT = 1e-9
+MAX_RESTARTS = 30  # ARPACK implicit restarts per attempt (the stage meshes need 1-5): a solve always ends
+# Single-vector Lanczos finds the second copy of a double eigenvalue (the stage's x-y symmetry) only as
+# round-off brings it into the Krylov space; with the last wanted pairs converging within 2-5 restarts
+# it was missed in 6 of 25 material variants at 4 modes (the next eigenvalue taking its place). Two more
+# pairs than asked, dropped afterwards, leave the time to find it: 0 of 25 missed.
+EXTRA_PAIRS = 2
+MAX_ATTEMPTS = 3  # shifts tried when the first one lies above the flexible eigenvalues
+RIGID_SEPARATION = 1e-4  # |rigid eigenvalue| / first flexible eigenvalue above this: degenerate problem
+MAX_MODES = 200  # practical cap on the flexible modes of one solve (each ARPACK restart costs ~ncv^2 N)
+
+
+class EigenSolverError(SimulationError):
+    """The free-free eigenproblem cannot be solved reliably (degenerate scales, no convergence)."""
+
+    def __init__(self, reason):
+        self.reason = reason
+        super().__init__(f"FE modal analysis: {reason}")
 
 
 def nested_dissection(points, adjacency, leaf=32):
@@ -53,27 +82,131 @@ def _start_vector(n):
     return np.random.default_rng(12345).standard_normal(n)
 
 
-def solve_modes(K, M, n_modes, order=None, n_rigid=6):
-    """Lowest n_rigid + n_modes eigenpairs of K phi = w^2 M phi (shift-invert Lanczos, ARPACK).
+def problem_scales(K, M):
+    """(min, max) of K_ii / M_ii over the DOFs with mass (finite, positive ratios only).
 
-    `order` is a node permutation (nested_dissection) for the sparse LU of K - SHIFT*M; the matrix is
-    symmetric positive definite, so no pivoting is needed and the order is kept as given.
+    The max is the scale of the largest eigenvalues of K phi = w^2 M phi (eps times it: the round-off
+    level of the zero eigenvalues); the min, the scale of the softest or heaviest part.
     """
-    k = n_modes + n_rigid
-    n = K.shape[0]
-    if order is None:
-        lam, vec = eigsh(K, k=k, M=M, sigma=SHIFT, which="LM", tol=EIGEN_TOL, v0=_start_vector(n))
-    else:
-        perm = (6 * order[:, None] + np.arange(6)).ravel()
+    k, m = K.diagonal(), M.diagonal()
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        r = k[m > 0] / m[m > 0]
+    r = r[np.isfinite(r) & (r > 0)]
+    if len(r) == 0:
+        raise EigenSolverError("no degree of freedom has both a finite stiffness and a mass (diag K / diag M "
+                               "is zero or not finite everywhere): the stiffness or density over- or underflows")
+    return float(r.min()), float(r.max())
+
+
+def _factor(A, perm, sigma):
+    """OPinv = A^-1 as a LinearOperator (sparse LU of A = K - sigma M); perm: symmetric DOF order or None."""
+    n = A.shape[0]
+    try:
+        if perm is None:
+            lu = splu(A.tocsc())
+            return LinearOperator((n, n), matvec=lu.solve, dtype=float)
         inv = np.empty_like(perm)
         inv[perm] = np.arange(n)
-        A = (K - SHIFT * M).tocsc()[perm][:, perm].tocsc()
-        lu = splu(A, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-        op = LinearOperator((n, n), matvec=lambda b: lu.solve(b[perm])[inv], dtype=float)
-        lam, vec = eigsh(K, k=k, M=M.tocsr(), sigma=SHIFT, which="LM", OPinv=op, tol=EIGEN_TOL,
-                         v0=_start_vector(n))
-    order_ = np.argsort(lam)
-    return lam[order_], vec[:, order_]
+        # symmetric positive definite for sigma < 0: no pivoting needed, the order is kept as given
+        lu = splu(A.tocsc()[perm][:, perm].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0,
+                  options={"SymmetricMode": True})
+    except RuntimeError as exc:  # SuperLU: "Factor is exactly singular"
+        raise EigenSolverError(f"K - sigma M (sigma = {sigma:.3g} (rad/s)^2) cannot be factored: {exc}") from None
+    return LinearOperator((n, n), matvec=lambda b: lu.solve(b[perm])[inv], dtype=float)
+
+
+def _shift_invert(K, M, k, sigma, perm, maxiter, m_scale):
+    """k eigenpairs of (K, M) nearest sigma, by ARPACK on the pencil scaled to order one: K / (|sigma| m),
+    M / m, shift -1 (m: the largest diagonal entry of M). ARPACK's convergence test has an absolute floor
+    eps^(2/3) on the Ritz values 1/(lambda - sigma); without the scaling a problem with large eigenvalues
+    (light or stiff materials) stops early and misses modes, and tiny masses underflow in the M inner
+    products. EXTRA_PAIRS more pairs are computed and dropped."""
+    with np.errstate(over="ignore"):
+        Kh, Mh = K * (1.0 / (abs(sigma) * m_scale)), M * (1.0 / m_scale)
+    if not (np.all(np.isfinite(Kh.data)) and np.all(np.isfinite(Mh.data))):
+        raise EigenSolverError(f"K and M cannot be scaled to order one (shift {sigma:.3g} (rad/s)^2): "
+                               "the stiffness or mass scale over- or underflows")
+    op = _factor(Kh + Mh, perm, sigma)
+    try:
+        lam, vec = eigsh(Kh, k=min(k + EXTRA_PAIRS, K.shape[0] - 1), M=Mh.tocsr(), sigma=-1.0, which="LM",
+                         OPinv=op, tol=EIGEN_TOL, v0=_start_vector(K.shape[0]), maxiter=maxiter)
+    except ArpackNoConvergence as exc:
+        raise ArpackNoConvergence(str(exc), np.real(exc.eigenvalues) * abs(sigma),
+                                  exc.eigenvectors / np.sqrt(m_scale)) from None
+    keep = np.argsort(lam)[:k]
+    return lam[keep] * abs(sigma), vec[:, keep] / np.sqrt(m_scale)
+
+
+def _check_separation(lam, n_rigid, scale):
+    """The rigid eigenvalues must be round-off zeros well below the first flexible one."""
+    if n_rigid == 0:
+        return
+    first, noise = lam[n_rigid], np.abs(lam[:n_rigid]).max()
+    if not first > 0 or noise > RIGID_SEPARATION * first:
+        raise EigenSolverError(
+            f"the {n_rigid} rigid-body modes cannot be told apart from the flexible ones (largest rigid "
+            f"eigenvalue {noise:.3g}, first flexible {first:.3g} (rad/s)^2, stiffness/mass scale "
+            f"{scale:.3g} (rad/s)^2): the stiffness or mass contrast between the parts is beyond double "
+            "precision")
+
+
+def solve_modes(K, M, n_modes, order=None, n_rigid=6, maxiter=MAX_RESTARTS):
+    """Lowest n_rigid + n_modes eigenpairs of K phi = w^2 M phi (shift-invert Lanczos, ARPACK).
+
+    `order` is a node permutation (nested_dissection) for the sparse LU of K - sigma M. The shift sigma
+    follows the problem's scale (SHIFT_FLOOR); each ARPACK run is limited to `maxiter` restarts. If the
+    first flexible eigenvalue found is not well above the shift, or ARPACK does not converge, the solve is
+    repeated (at most MAX_ATTEMPTS shifts) with a shift a hundredth of the lowest flexible eigenvalue found,
+    or 1e-6 of the previous one when none was found. Raises EigenSolverError (a SimulationError) when
+    the problem is degenerate (non-finite matrices, singular factorization, rigid modes not separated
+    from the flexible ones) or the solver does not converge, so a solve always ends.
+    """
+    n = K.shape[0]
+    if isinstance(n_modes, bool) or not isinstance(n_modes, numbers.Integral) or not 1 <= n_modes < n - n_rigid:
+        raise ValueError(f"n_modes = {n_modes!r}: need an integer in [1, {n - n_rigid - 1}]")
+    k = int(n_modes) + n_rigid
+    K, M = sp.csc_matrix(K), sp.csc_matrix(M)
+    for name, A in (("K", K), ("M", M)):
+        if not np.all(np.isfinite(A.data)):
+            raise EigenSolverError(f"the {name} matrix has non-finite entries (material data over- or underflow)")
+    soft, scale = problem_scales(K, M)
+    sigma = -min(SHIFT_FLOOR * np.finfo(float).eps * scale, SHIFT_SOFT * soft)
+    perm = None if order is None else (6 * np.asarray(order)[:, None] + np.arange(6)).ravel()
+    m_scale = float(M.diagonal().max())  # > 0: problem_scales found DOFs with mass
+    blind = False  # the shift is a guess below a failed one, not derived from eigenvalues found
+    for attempt in range(MAX_ATTEMPTS):
+        last = attempt == MAX_ATTEMPTS - 1
+        try:
+            lam, vec = _shift_invert(K, M, k, sigma, perm, maxiter, m_scale)
+        except ArpackNoConvergence as exc:
+            if last:
+                raise EigenSolverError(f"ARPACK did not converge in {maxiter} restarts at {MAX_ATTEMPTS} shifts "
+                                       f"(last {sigma:.3g} (rad/s)^2; {len(exc.eigenvalues)} of {k} eigenpairs)"
+                                       ) from None
+            # most likely the shift lies above the spectrum sought (parts far lighter or softer than
+            # others): lower it, to a hundredth of the lowest flexible eigenvalue that did converge
+            found = np.sort(np.real(exc.eigenvalues))
+            found = found[found > np.finfo(float).eps * scale]  # above the round-off of the rigid modes
+            if len(found) and found[0] < 10 * abs(sigma):
+                sigma, blind = -0.01 * found[0], False
+            else:
+                sigma, blind = sigma * 1e-6, True
+            continue
+        if not (np.all(np.isfinite(lam)) and np.all(np.isfinite(vec))):
+            raise EigenSolverError("the eigen-solver returned non-finite values")
+        order_ = np.argsort(lam)
+        lam, vec = lam[order_], vec[:, order_]
+        first = lam[n_rigid]
+        if 0 < first < 10 * abs(sigma) or (blind and first > 0):
+            # the shift is not well below the modes sought, or a guess: again, from the modes found
+            if last:
+                raise EigenSolverError(f"no shift below the flexible eigenvalues found in {MAX_ATTEMPTS} "
+                                       f"attempts (last {sigma:.3g}, first flexible {first:.3g} (rad/s)^2)")
+            sigma, blind = -0.01 * first, False
+            continue
+        break
+    _check_separation(lam, n_rigid, scale)
+    return lam, vec
 
 
 def rigid_body_modes(nodes, point):
@@ -253,44 +386,189 @@ def modal_from_matrices(K, M, nodes, quads, part, n_modes, base_quads, half):
 def _cache_key(design, n_modes):
     src = Path(__file__).resolve().parents[1]
     h = hashlib.sha256()
-    for f in sorted([*src.glob("fem/*.py"), src / "geometry.py"]):
+    for f in sorted([*src.glob("fem/*.py"), src / "geometry.py", src / "layouts.py", src / "instruments.py"]):
         h.update(f.read_bytes())
-    payload = {k: v for k, v in asdict(design).items() if k not in ("name", "path", "sensors", "control")}
+    skip = ("name", "path", "sensors", "control", "placement", "optimization", "model_update")
+    payload = {k: v for k, v in asdict(design).items() if k not in skip}
     h.update(json.dumps(payload, sort_keys=True, default=str).encode())
     h.update(str(n_modes).encode())
     return h.hexdigest()[:24]
 
 
-def modal_analysis(stage, n_modes, cache=True):
+def max_modes(n_nodes, n_rigid=6):
+    """Largest n_modes one solve can give on a mesh of n_nodes shell nodes: the DOFs that carry mass
+    (5 per node, the drilling rotation is massless) minus the rigid modes and one (ARPACK needs k < n),
+    capped at MAX_MODES."""
+    return max(0, min(MAX_MODES, 5 * n_nodes - n_rigid - 1))
+
+
+def check_n_modes(n_modes, n_nodes, source="<command line>"):
+    """n_modes as an int, or ModelError(source, 'n_modes', ...) naming the allowed range [1, N]."""
+    top = max_modes(n_nodes)
+    if isinstance(n_modes, bool) or not isinstance(n_modes, numbers.Integral) or not 1 <= n_modes <= top:
+        raise ModelError(source, "n_modes", n_modes,
+                         f"allowed range [1, {top}] (flexible modes of this {n_nodes}-node mesh, at most {MAX_MODES})")
+    return int(n_modes)
+
+
+def modal_analysis(stage, n_modes, cache=True, source="<command line>"):
     """Free-free modes of a Stage (public API): ModalModel with n_modes flexible modes.
 
-    Results are cached on disk under .cache/modes keyed by a hash of every input that can change them
-    (geometry, layout, magnets, materials, mesh, n_modes and the FE source code itself).
+    n_modes must lie in [1, max_modes(nodes)], else ModelError(source, "n_modes", ...) before any work
+    (`source`: where the value came from, the design path for a value read from a design file).
+    Results are cached on disk under <stage_sim.paths.cache_dir()>/modes, keyed by a hash of every input
+    that can change them (geometry, layout, magnets, materials, mesh, n_modes and the FE source code
+    itself). Each entry stores its key and a sha256 of its arrays; an entry that cannot be read, belongs to
+    another key, fails its checksum or does not fit the mesh is recomputed and replaced. A cache directory
+    that cannot be written only costs the caching (one warning on stderr).
+    A numerically degenerate problem (e.g. a stage material far softer than the magnet arrays) raises
+    ModelError naming the design file and the material property.
     """
     design, mesh = stage.design, stage.shell_mesh
-    path = CACHE_DIR / "modes" / f"{_cache_key(design, n_modes)}.npz"
-    if cache and path.is_file():
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-        return _from_arrays(arrays)
-    K, M = stage_matrices(design, mesh)
-    model = modal_from_matrices(K, M, mesh.nodes, mesh.quads, mesh.part, n_modes, mesh.base_quads,
-                                design.layout.size / 2)
+    n_modes = check_n_modes(n_modes, len(mesh.nodes), source)
+    key = _cache_key(design, n_modes)
+    path = _cache_root() / "modes" / f"{key}.npz"
     if cache:
-        _save_atomic(path, model)
+        model = _load_entry(path, key, mesh, n_modes)
+        if model is not None:
+            return model
+    K, M = stage_matrices(design, mesh)
+    try:
+        model = modal_from_matrices(K, M, mesh.nodes, mesh.quads, mesh.part, n_modes, mesh.base_quads,
+                                    design.layout.size / 2)
+    except EigenSolverError as exc:
+        raise _degenerate_design_error(design, exc) from exc
+    if cache:
+        _store_entry(path, key, model)
     return model
 
 
+def _degenerate_design_error(design, exc):
+    """ModelError naming the design file and the material property that most likely makes the FE
+    eigenproblem degenerate: the larger stiffness (or density) contrast between the stage material and
+    the bonded magnet arrays."""
+    st, mg = getattr(design, "stage_material", None), getattr(design, "magnet_material", None)
+    file = getattr(design, "path", "<memory>")
+    if st is None or mg is None:
+        return ModelError(file, "materials", None, str(exc))
+    e_m = mg.youngs_modulus * mg.array_modulus_factor
+    stiff, heavy = e_m / st.youngs_modulus, mg.density / st.density
+    stage_key, magnet_key = f"materials.stage ({st.name})", f"magnets.material ({mg.name})"
+    if abs(np.log10(stiff)) >= abs(np.log10(heavy)):
+        key, value = ((f"{stage_key}.youngs_modulus", st.youngs_modulus) if stiff >= 1 else
+                      (f"{magnet_key}.youngs_modulus", mg.youngs_modulus))
+    else:
+        key, value = ((f"{stage_key}.density", st.density) if heavy >= 1 else
+                      (f"{magnet_key}.density", mg.density))
+    return ModelError(file, key, value,
+                      f"the free-free eigenproblem is numerically degenerate: {exc.reason}. Stage "
+                      f"{st.name}: E = {st.youngs_modulus:g} Pa, density = {st.density:g} kg/m^3; magnet arrays "
+                      f"{mg.name}: E x array_modulus_factor = {e_m:g} Pa, density = {mg.density:g} kg/m^3 "
+                      f"(ratios array/stage: stiffness {stiff:.3g}, density {heavy:.3g}); use physical "
+                      "material data")
+
+
+# ----------------------------------------------------------------------------------------------
+# disk cache of modal models
+# ----------------------------------------------------------------------------------------------
+_warned_dirs = set()
+
+
+def _cache_root():
+    """The cache directory, evaluated at call time (stage_sim.paths: --cache, $STAGE_SIM_CACHE, user cache)."""
+    return paths.cache_dir()
+
+
+def _warn(message):
+    print(f"stage-sim: warning: {message}", file=sys.stderr)
+
+
+def _entry_checksum(key, arrays):
+    """sha256 over the key and every array (name, dtype, shape, bytes), in name order."""
+    h = hashlib.sha256(key.encode())
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"\0{name}\0{a.dtype.str}\0{a.shape}\0".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _entry_arrays(model):
+    data = {k: np.asarray(getattr(model, k)) for k in ModalModel.__dataclass_fields__}
+    data["descriptions"] = np.array(model.descriptions, dtype=str)
+    return data
+
+
+def _check_entry(arrays, key, mesh, n_modes):
+    """Reason why a loaded entry cannot be used, or None."""
+    stored_key, stored_sum = arrays.pop("_key", None), arrays.pop("_sha256", None)
+    if stored_key is None or stored_sum is None:
+        return "no key or checksum (old format)"
+    if str(stored_key) != key:
+        return f"it belongs to key {str(stored_key)[:24]!r}"
+    fields = set(ModalModel.__dataclass_fields__)
+    if set(arrays) != fields:
+        return f"wrong arrays {sorted(set(arrays) ^ fields)}"
+    if _entry_checksum(key, arrays) != str(stored_sum):
+        return "checksum mismatch"
+    n_dof = 6 * len(mesh.nodes)
+    expected = {"frequencies_hz": (n_modes,), "shapes": (n_dof, n_modes), "rigid_modes": (n_dof, 6),
+                "rigid_mass": (6, 6), "rigid_frequencies_hz": (6,), "center_of_mass": (3,), "mass": (),
+                "nodes": mesh.nodes.shape, "quads": mesh.quads.shape, "part": mesh.part.shape,
+                "base_quads": mesh.base_quads.shape, "descriptions": (n_modes,)}
+    for name, shape in expected.items():
+        if arrays[name].shape != shape:
+            return f"{name} has shape {arrays[name].shape}, expected {shape}"
+    if not (np.array_equal(arrays["nodes"], mesh.nodes) and np.array_equal(arrays["quads"], mesh.quads)):
+        return "it is for another mesh"
+    if not all(np.all(np.isfinite(arrays[k])) for k in ("frequencies_hz", "shapes", "rigid_mass", "mass")):
+        return "non-finite values"
+    return None
+
+
+def _load_entry(path, key, mesh, n_modes):
+    """The cached ModalModel at path if it exists and checks out, else None (a damaged entry is reported
+    on stderr; the caller recomputes and replaces it)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        reason = _check_entry(arrays, key, mesh, n_modes)
+        if reason is None:
+            return _from_arrays(arrays)
+    except (FileNotFoundError, NotADirectoryError):
+        return None  # not cached yet (or no cache directory at all)
+    except Exception as exc:  # truncated zip, bad header, object arrays, unreadable file, wrong dtypes, ...
+        reason = f"unreadable ({type(exc).__name__}: {exc})"
+    _warn(f"ignoring the cached modes {path}: {reason}; recomputing")
+    return None
+
+
+def _store_entry(path, key, model):
+    """Write the entry atomically with its key and checksum; an unwritable cache only warns (once per
+    directory)."""
+    data = _entry_arrays(model)
+    data["_sha256"] = np.array(_entry_checksum(key, data))
+    data["_key"] = np.array(key)
+
+    def write(tmp):
+        with open(tmp, "wb") as f:  # a file object: numpy would append '.npz' to a name
+            np.savez(f, **data)
+
+    try:
+        atomic_write(path, write)
+    except OSError as exc:
+        where = str(path.parent)
+        if where not in _warned_dirs:
+            _warned_dirs.add(where)
+            _warn(f"cannot write the mode cache in {where} ({type(exc).__name__}: {exc}); "
+                  "computing without caching")
+
+
 def _from_arrays(arrays):
+    arrays = dict(arrays)
     arrays["descriptions"] = tuple(str(s) for s in arrays["descriptions"])
     arrays["mass"] = float(arrays["mass"])
     return ModalModel(**arrays)
-
-
-def _save_atomic(path, model):
-    data = {k: getattr(model, k) for k in ModalModel.__dataclass_fields__}
-    data["descriptions"] = np.array(data["descriptions"], dtype=str)
-    atomic_write(path, lambda tmp: np.savez(tmp, **data))
 
 
 def rectangular_plate_modes(lx, ly, thickness, E, nu, rho, n_modes, n_elements):
