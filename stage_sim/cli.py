@@ -152,9 +152,23 @@ def _suffixed(path, name):
 
 
 # ----------------------------------------------------------------------------------------------
+def _precheck_designs(args, outputs):
+    """Every input file and output location of a long command, validated before the first FE solve."""
+    from .config import load_design, load_hardware
+
+    for path in (args.baseline, args.proposed):
+        load_design(path)
+    load_hardware(args.hardware)
+    for name in outputs:
+        _check_output(f"{args.out}/{name}", (), "--out")
+
+
 def cmd_codesign(args):
     from .design.codesign import run_codesign
 
+    _precheck_designs(args, ("table2.md",))
+    if args.max_eval < 1:
+        raise ModelError("<command line>", "--max-eval", args.max_eval, "at least 1")
     rows, md = run_codesign(args.baseline, args.proposed, args.hardware, args.out, algorithm=args.algorithm,
                             max_eval=args.max_eval, write_models=not args.dry_run, progress=_progress)
     _progress(f"[codesign] wrote {args.out}/table2.md and table2.json"
@@ -166,6 +180,14 @@ def cmd_codesign(args):
 # ----------------------------------------------------------------------------------------------
 def cmd_sweep(args):
     from .design.sweep import run_sweep
+
+    _precheck_designs(args, ("sweep.csv",))
+    for option, values in (("--baseline-bounds", args.baseline_bounds), ("--controlled-bounds", args.controlled_bounds)):
+        bad = [v for v in values if not 1.0 <= v <= 1e5]
+        if bad:
+            raise ModelError("<command line>", option, bad[0], "frequency bounds in [1, 1e5] Hz")
+    if args.workers < 1 or args.max_eval < 1:
+        raise ModelError("<command line>", "--workers/--max-eval", (args.workers, args.max_eval), "at least 1")
 
     rows = run_sweep(args.baseline, args.proposed, args.hardware, args.baseline_bounds, args.controlled_bounds,
                      f"{args.out}/sweep.csv", f"{args.out}/sweep.png", algorithm=args.algorithm,
@@ -353,6 +375,8 @@ def cmd_export_controller(args):
 def cmd_report(args):
     from .report import run_report
 
+    _check_output(f"{args.out}/report.md", (".md",), "--out")
+
     path = run_report(args.out, args.hardware, args.redo_codesign, progress=_progress)
     print(path)
 
@@ -383,6 +407,14 @@ def _playback_options(p):
     p.add_argument("--live", action="store_true", help="with --html, also serve the live page")
 
 
+def _hardware_option(p):
+    p.add_argument("--hardware", default=HARDWARE, help="hardware file (default: the shipped models/hardware.toml)")
+
+
+def _json_option(p):
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+
 def build_parser():
     p = argparse.ArgumentParser(
         prog="stage-sim",
@@ -404,7 +436,7 @@ def build_parser():
     m.add_argument("--stl", metavar="FILE", help="write the watertight solid (aluminium + magnets) as STL")
     m.add_argument("--plot", metavar="PNG", help="plot the first four mode shapes")
     m.add_argument("--no-cache", action="store_true", help="recompute even if a cached result exists")
-    m.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    _json_option(m)
     m.set_defaults(func=cmd_modes)
 
     lp = sub.add_parser("loops", help="tune the seven (six) SISO loops and print bandwidth, Ms and margins",
@@ -413,13 +445,13 @@ def build_parser():
                                     "||S||inf <= max_sensitivity (paper eq. 8, sampling and delay included), "
                                     "and check the MIMO closed loop by its eigenvalues.")
     lp.add_argument("design", nargs="+", help="one or more stage design files")
-    lp.add_argument("--hardware", default=HARDWARE, help="hardware file (default: the shipped models/hardware.toml)")
+    _hardware_option(lp)
     lp.add_argument("--plot", metavar="PNG", help="Bode plots of the loop gains (paper Fig. 5 style)")
     lp.add_argument("--channels", nargs="+", default=["y", "z"], metavar="CH",
                     help="channels to plot (default: y z; x y z theta_x theta_y theta_z q1)")
     lp.add_argument("--export", metavar="NPZ", help="write every channel's plant and controller state space "
                     "(discrete, with the sample time) for python-control / MATLAB; one file per design")
-    lp.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    _json_option(lp)
     lp.set_defaults(func=cmd_loops)
 
     c = sub.add_parser("codesign", help="sequential co-design: geometry (eq. 1), sensors (eq. 3), tuning; Table 2",
@@ -430,7 +462,7 @@ def build_parser():
                                    "each file's [control] omega_low / omega_high / controlled_modes.")
     c.add_argument("--baseline", default=BASELINE, help="baseline design file (default: the shipped one)")
     c.add_argument("--proposed", default=PROPOSED, help="proposed design file (default: the shipped one)")
-    c.add_argument("--hardware", default=HARDWARE, help="hardware file (default: the shipped models/hardware.toml)")
+    _hardware_option(c)
     c.add_argument("--algorithm", default="LN_COBYLA", choices=["LN_COBYLA", "LD_SLSQP"],
                    help="NLopt algorithm: LN_COBYLA (paper, derivative-free; default) or LD_SLSQP "
                         "(analytic eigenvalue sensitivities)")
@@ -448,7 +480,7 @@ def build_parser():
                                    "OUT/sweep.png.")
     w.add_argument("--baseline", default=BASELINE, help="baseline design file (family, start; default: the shipped one)")
     w.add_argument("--proposed", default=PROPOSED, help="proposed design file (family, start; default: the shipped one)")
-    w.add_argument("--hardware", default=HARDWARE, help="hardware file (default: the shipped models/hardware.toml)")
+    _hardware_option(w)
     w.add_argument("--baseline-bounds", type=float, nargs="+", default=[150, 200, 250, 300, 400], metavar="HZ",
                    help="first-mode bounds of the baseline family [Hz] (default 150 200 250 300 400)")
     w.add_argument("--controlled-bounds", type=float, nargs="+", default=[300, 450, 600, 800, 1000], metavar="HZ",
@@ -458,7 +490,7 @@ def build_parser():
     w.add_argument("--max-eval", type=int, default=80, help="NLopt evaluation limit per point (default 80)")
     w.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
     w.add_argument("--out", default="out", help="output directory (default out)")
-    w.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    _json_option(w)
     w.set_defaults(func=cmd_sweep)
 
     sm = sub.add_parser("simulate", help="run a scenario (step or scan move) on one or more designs",
@@ -468,14 +500,14 @@ def build_parser():
     sm.add_argument("scenario", help="scenario settings, e.g. scenarios/step_move.toml")
     sm.add_argument("--design", nargs="+", default=[BASELINE, PROPOSED],
                     help="design files (default: baseline and proposed)")
-    sm.add_argument("--hardware", default=HARDWARE, help="hardware file (default: the shipped models/hardware.toml)")
+    _hardware_option(sm)
     sm.add_argument("--out", default="out", help="output directory (default out)")
     _playback_options(sm)
     sm.add_argument("--structure", choices=["blocks", "fused"], default="blocks",
                     help="Diagram structure: blocks = the paper's Fig. 3 as named systems (default); fused = "
                          "the fast path (one controller LinearSystem, one actuator step), equal to round-off")
     sm.add_argument("--meshcat", action="store_true", help="play the last design's run in Meshcat afterwards")
-    sm.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    _json_option(sm)
     sm.set_defaults(func=cmd_simulate)
 
     pb = sub.add_parser("playback", help="animate a simulation log or a mode shape in Meshcat (HTTP)",
@@ -497,14 +529,14 @@ def build_parser():
                                     "design with those corrections ([model_update]) and re-tune its loops.")
     fr.add_argument("measured", help="measured FRF file (.csv or .mat)")
     fr.add_argument("--design", required=True, help="the design the measurement is of")
-    fr.add_argument("--hardware", default=HARDWARE, help="hardware file (default: the shipped models/hardware.toml)")
+    _hardware_option(fr)
     fr.add_argument("--plot", metavar="PNG", help="Bode overlay of measurement and model per channel (coherence "
                     "shaded)")
     fr.add_argument("--update", metavar="TOML", help="write the design with the identified [model_update] here")
     fr.add_argument("--overwrite", action="store_true", help="allow --update to replace an existing file")
     fr.add_argument("--retune", action="store_true", help="re-tune the loops on the updated plant and show the "
                     "margins before (nominal controllers) and after")
-    fr.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    _json_option(fr)
     fr.set_defaults(func=cmd_frf)
 
     ec = sub.add_parser("export-controller", help="write the tuned controller for a real-time target (JSON, C99, .mat)",
@@ -515,7 +547,7 @@ def build_parser():
                                     "stage_controller.h/.c (dependency-free C99: init/step, no allocation) and "
                                     "stage_controller.mat (MATLAB/Simulink state spaces).")
     ec.add_argument("design", help="stage design file")
-    ec.add_argument("--hardware", default=HARDWARE, help="hardware file (default: the shipped models/hardware.toml)")
+    _hardware_option(ec)
     ec.add_argument("--out", required=True, help="output folder")
     ec.add_argument("--overwrite", action="store_true", help="replace existing files that differ")
     ec.add_argument("--json", action="store_true", help="print the written files as JSON")

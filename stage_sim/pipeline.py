@@ -17,7 +17,7 @@ from .config import GRAVITY, Design, Hardware
 from .control.loops import LoopBlocks, loop_blocks, loop_table
 from .fem import modal_analysis
 from .geometry import Stage, build_stage
-from .instruments import thrust_axes
+from .instruments import sensor_types, thrust_axes
 from .magnetics import build_motor, peak_force
 
 MIN_MODES = 20  # flexible modes computed at least (the plant keeps design.control.n_modes of them)
@@ -79,6 +79,7 @@ def evaluate(design: Design, hardware: Hardware, place: bool = False, sampling_o
     """Run the pipeline on one design. `place`: eq. (3) for designs with a controlled mode;
     `sampling_only`: also tune under paper_timing (the row gains the *_sampling_only figures)."""
     say = progress or (lambda msg: None)
+    sensor_types(design, hardware)  # every sensor's type exists and can measure where it is: before the FE
     stage = build_stage(design) if stage is None else stage
     model = modal_model(design, stage, cache) if model is None else model
     placement = None

@@ -174,5 +174,6 @@ def metrics_table(results):
     row("saturated phases", lambda m: str(len(m["saturation_events"])))
     row("peak flexible deflection at sensors [um]", lambda m: f"{m['peak_flexible_deflection_at_sensors_m'] * 1e6:.3f}")
     row("sensors out of range", lambda m: str(len(m["sensor_out_of_range"])))
-    row("real-time factor", lambda m: f"{m['real_time_factor']:.1f}")
+    row("real-time factor (after the first step)", lambda m: f"{m['real_time_factor']:.1f}")
+    row("first step, kernels loaded/compiled [s]", lambda m: f"{m['first_step_s']:.2f}")
     return "\n".join(lines)

@@ -25,6 +25,7 @@ from .errors import ModelError, SimulationError
 DIVERGENCE_LIMITS = {"translation": 5e-3, "rotation": 5e-3, "deflection": 1e-3}
 BLOW_UP = 1.0  # any modal coordinate this large (or not finite) ends the run at once
 CHECK_PERIOD = 5e-3  # s between the per-channel checks
+HASH_SHOWN = 10  # hex digits of a sha256 shown in messages
 
 
 @dataclass(frozen=True)
@@ -458,8 +459,8 @@ def load_log(path):
         raise ModelError(path, "q", f"shape {q.shape}, t {t.shape}", "a log's modal coordinates (T, n) with T times")
     now = file_hash(design)
     if now != digest:
-        raise ModelError(path, "design_sha256", digest[:12], f"the design file {design} "
-                         + ("is gone" if not now else f"changed since the run (now {now[:12]}): re-run the scenario"))
+        raise ModelError(path, "design_sha256", digest[:HASH_SHOWN], f"the design file {design} "
+                         + ("is gone" if not now else f"changed since the run (now {now[:HASH_SHOWN]}): re-run the scenario"))
     return design, t, q
 
 
