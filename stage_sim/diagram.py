@@ -121,7 +121,8 @@ def build_closed_loop(design, hardware, scenario: Scenario, blocks):
 
     logs maps names to VectorLogSinks, logged every controller period: `plant` (the modal plant's
     stacked outputs, systems.loop.plant_output_groups), `controller_input` ([measurements S, reference
-    n_c, feedforward n_c]) and `actuator` (nonlinear: forces F, phase currents, voltages, saturation
+    n_c, feedforward n_c]; the fused path also logs the unit noise S after the measurements, and its
+    linear option the noise-free readings, the noise being added in the controller) and `actuator` (nonlinear: forces F, phase currents, voltages, saturation
     flags; linear: forces F). info carries the blocks, the profile, the systems whose contexts a caller
     sets (initial states) and the names of every logged column (`log_names`).
     """
@@ -132,27 +133,31 @@ def build_closed_loop(design, hardware, scenario: Scenario, blocks):
     sensors = sensor_model(design, hardware)
     b = DiagramBuilder()
 
-    plant = b.AddSystem(blocks_lib.modal_plant(blocks))
+    plant = blocks_lib.modal_plant(blocks, b, nest=not fused)
     T = profile.position.shape[0]
     w = np.random.default_rng(scenario.seed).standard_normal((T, n_s)) if scenario.noise else np.zeros((T, n_s))
-    sp = b.AddSystem(blocks_lib.setpoints(profile.times, w, measured_reference(blocks, profile),
-                                          feedforward(blocks, profile)))
-    if linear:
-        readout = b.AddSystem(blocks_lib.linear_sensors(sensors))
+    sp = blocks_lib.setpoints(profile.times, w, measured_reference(blocks, profile), feedforward(blocks, profile),
+                              b, nest=not fused)
+    noise_in_controller = fused and linear  # the fast linear path adds the noise in the controller's matrices
+    if noise_in_controller:
+        measurements = plant.GetOutputPort("sensor_readings")
     else:
-        readout = b.AddSystem(blocks_lib.SensorReadout(sensors if scenario.quantization else sensors.ideal()))
-        readout.set_name("sensors")
-    b.Connect(plant.GetOutputPort("sensor_readings"), readout.GetInputPort("sensor_readings"))
-    b.Connect(sp.GetOutputPort("noise"), readout.GetInputPort("noise"))
-    measurements = readout.GetOutputPort("measurements")
+        if linear:
+            readout = blocks_lib.linear_sensors(sensors, b)
+        else:
+            readout = b.AddSystem(blocks_lib.SensorReadout(sensors if scenario.quantization else sensors.ideal()))
+            readout.set_name("sensors")
+        b.Connect(plant.GetOutputPort("sensor_readings"), readout.GetInputPort("sensor_readings"))
+        b.Connect(sp.GetOutputPort("noise") if not fused else _noise_part(b, sp, n_s), readout.GetInputPort("noise"))
+        measurements = readout.GetOutputPort("measurements")
 
     if fused:
-        ctrl = b.AddSystem(blocks_lib.fused_controller(blocks))
+        ctrl = blocks_lib.fused_controller(blocks, sensors.noise_rms if noise_in_controller else np.zeros(n_s), b)
         b.Connect(measurements, ctrl.GetInputPort("measurements"))
-        b.Connect(sp.GetOutputPort("reference"), ctrl.GetInputPort("reference"))
-        b.Connect(sp.GetOutputPort("feedforward"), ctrl.GetInputPort("feedforward"))
+        b.Connect(sp.GetOutputPort("all"), ctrl.GetInputPort("setpoints"))
         command, controller_input = ctrl.GetOutputPort("force_command"), ctrl.GetOutputPort("inputs")
         controllers = [ctrl.GetSubsystemByName("decoupling_bank_recoupling")]
+        input_groups = [("measurements", n_s), ("noise", n_s), ("reference", n_c), ("feedforward", n_c)]
     else:
         command, controllers = _structured_controller(b, blocks, measurements, sp)
         log_mux = b.AddSystem(Multiplexer([n_s, n_c, n_c]))
@@ -160,11 +165,12 @@ def build_closed_loop(design, hardware, scenario: Scenario, blocks):
         for i, port in enumerate((measurements, sp.GetOutputPort("reference"), sp.GetOutputPort("feedforward"))):
             b.Connect(port, log_mux.get_input_port(i))
         controller_input = log_mux.get_output_port(0)
+        input_groups = [("measurements", n_s), ("reference", n_c), ("feedforward", n_c)]
 
     motion = plant.GetOutputPort("array_motion")
     holds = []
     if linear:
-        act = b.AddSystem(blocks_lib.linear_actuators(blocks))
+        act = blocks_lib.linear_actuators(blocks, b, nest=not fused)
         b.Connect(command, act.GetInputPort("force_command"))
         forces = telemetry = act.GetOutputPort("forces")
         actuator_systems = {"actuators": act.GetSubsystemByName("actuator_pipeline")}
@@ -189,13 +195,16 @@ def build_closed_loop(design, hardware, scenario: Scenario, blocks):
     diagram = b.Build()
     diagram.set_name(f"stage_{design.name}_{scenario.name}")
     groups = blocks_lib.plant_output_groups(blocks)
-    names = {"plant": sum(groups.values(), ()),
-             "controller_input": sensors.names + tuple(f"reference.{c}" for c in blocks.channels)
-             + tuple(f"feedforward.{c}" for c in blocks.channels),
+    label = {"measurements": sensors.names, "noise": tuple(f"noise.{n}" for n in sensors.names),
+             "reference": tuple(f"reference.{c}" for c in blocks.channels),
+             "feedforward": tuple(f"feedforward.{c}" for c in blocks.channels)}
+    input_names = sum((label[g] for g, _ in input_groups), ())
+    names = {"plant": sum(groups.values(), ()), "controller_input": input_names,
              "actuator": _telemetry_names(design, linear)}
     info = {"blocks": blocks, "profile": profile, "plant": plant.GetSubsystemByName("modal_dynamics"),
             "actuators": actuator_systems, "controllers": controllers, "motion_holds": holds,
-            "sensors": sensors, "log_names": names, "plant_groups": groups, "linear": linear}
+            "sensors": sensors, "log_names": names, "plant_groups": groups, "linear": linear,
+            "controller_input_groups": input_groups, "noise_in_controller": noise_in_controller}
     return diagram, logs, info
 
 
@@ -204,7 +213,7 @@ def _structured_controller(b, blocks, measurements, sp):
     n_c = blocks.n_c
     ty = b.AddSystem(blocks_lib.matrix_gain(blocks.T_y, "T_y"))
     b.Connect(measurements, ty.get_input_port(0))
-    err = b.AddSystem(blocks_lib.error_block(n_c))
+    err = blocks_lib.error_block(n_c, b)
     b.Connect(sp.GetOutputPort("reference"), err.GetInputPort("reference"))
     b.Connect(ty.get_output_port(0), err.GetInputPort("decoupled"))
     split = b.AddSystem(Demultiplexer(n_c, 1))
@@ -225,6 +234,14 @@ def _structured_controller(b, blocks, measurements, sp):
     tu = b.AddSystem(blocks_lib.matrix_gain(blocks.T_u, "T_u"))
     b.Connect(ffsum.get_output_port(0), tu.get_input_port(0))
     return tu.get_output_port(0), controllers
+
+
+def _noise_part(b, sp, n_s):
+    """The unit-noise part of the stacked setpoints (fast path: one C++ Demultiplexer)."""
+    split = b.AddSystem(Demultiplexer([n_s, sp.GetOutputPort("all").size() - n_s]))
+    split.set_name("setpoints.noise")
+    b.Connect(sp.GetOutputPort("all"), split.get_input_port(0))
+    return split.get_output_port(0)
 
 
 def _structured_actuators(b, design, hardware, command, motion, dt):

@@ -4,7 +4,7 @@
     log["forces"]["array_1.vertical"], log["measurements"]["z1"], log["currents"]["array_2.phase_B.current"]
 
 A diverging run stops early and names the channel: every controller period a cheap monitor watches
-the plant state for blow-up (any modal coordinate beyond 1 m or not finite), and every `CHECK_PERIOD`
+the plant state for blow-up (the modal coordinates' norm beyond 1 m, or not finite), and every `CHECK_PERIOD`
 each channel is checked in its own units against DIVERGENCE_LIMITS; nothing is written for such a run.
 """
 from __future__ import annotations
@@ -23,7 +23,7 @@ from .errors import ModelError, SimulationError
 # |true tracking error| beyond which a loop counts as unstable: translations (m), rotations (rad), and the
 # flexible deflection at any sensor (m)
 DIVERGENCE_LIMITS = {"translation": 5e-3, "rotation": 5e-3, "deflection": 1e-3}
-BLOW_UP = 1.0  # any modal coordinate this large (or not finite) ends the run at once
+BLOW_UP = 1.0  # modal coordinates of this norm (or not finite) end the run at once
 CHECK_PERIOD = 5e-3  # s between the per-channel checks
 HASH_SHOWN = 10  # hex digits of a sha256 shown in messages
 
@@ -131,9 +131,12 @@ def _groups(raw, info):
 
     pg = info["plant_groups"]
     cut(raw["plant"], info["log_names"]["plant"], [(g, len(v)) for g, v in pg.items()])
-    n_s, n_c = len(pg["sensor_readings"]), info["blocks"].n_c
-    cut(raw["controller_input"], info["log_names"]["controller_input"],
-        [("measurements", n_s), ("reference", n_c), ("feedforward", n_c)])
+    cut(raw["controller_input"], info["log_names"]["controller_input"], info["controller_input_groups"])
+    if info["noise_in_controller"]:  # the fast linear path logged the noise-free readings and the unit noise
+        m, w = out["measurements"], out.pop("noise")
+        out["measurements"] = NamedSignals(m.names, m.data + w.data * info["sensors"].noise_rms)
+    else:
+        out.pop("noise", None)
     names = info["log_names"]["actuator"]
     n_f = info["blocks"].n_f
     if info["linear"]:
@@ -253,9 +256,11 @@ def run(design, hardware, scenario: Scenario, blocks, progress=None) -> Simulati
     ok = EventStatus.Succeeded()
     plant_sys = info["plant"]
 
-    def monitor(root_context):
-        v = np.abs(plant_state.value()[:ne]).max()
-        if v < BLOW_UP:  # also False for NaN
+    limit2 = BLOW_UP ** 2
+
+    def monitor(root_context):  # every step: keep it to one dot product (~1.5 us; numpy ufuncs cost ~8 us)
+        x = plant_state.value()[:ne]
+        if x.dot(x) < limit2:  # also False for NaN
             return ok
         return EventStatus.ReachedTermination(plant_sys, "diverged")
 
@@ -277,7 +282,8 @@ def run(design, hardware, scenario: Scenario, blocks, progress=None) -> Simulati
         ref[:min(6, blocks.n_c)] = profile.position[k, :6]
         bad = _divergence(plant_state.value()[:ne], ref, blocks)
         if bad is None and stopped:
-            bad = ("modal coordinates", float(np.abs(plant_state.value()[:ne]).max()), BLOW_UP, "(m, rad or modal)")
+            bad = ("modal coordinates (norm)", float(np.linalg.norm(plant_state.value()[:ne])), BLOW_UP,
+                   "(m, rad or modal)")
         if bad is not None:
             name, value, limit, unit = bad
             raise SimulationError(

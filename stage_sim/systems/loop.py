@@ -16,18 +16,50 @@ from pydrake.trajectories import PiecewisePolynomial
 from ..sensors import SensorModel
 
 
-def _named(builder, name):
-    diagram = builder.Build()
-    diagram.set_name(name)
-    return diagram
+class Group:
+    """Named ports of a few systems built together: nested as a sub-Diagram of that name (the named
+    blocks of the structured Diagram) or added flat into the parent (the fast path: each nesting level
+    costs ~0.6 us per step). Looked up like a Diagram: GetInputPort, GetOutputPort, GetSubsystemByName."""
+
+    def __init__(self, parent, name, nest):
+        self.parent, self.name, self.nest = parent, name, nest
+        self.builder = DiagramBuilder() if nest else parent
+        self.inputs, self.outputs, self.systems, self.diagram = {}, {}, {}, None
+
+    def add(self, system, name=None):
+        system = self.builder.AddSystem(system)
+        if name:
+            system.set_name(name if self.nest else f"{self.name}.{name}")
+            self.systems[name] = system
+        return system
+
+    def finish(self):
+        if self.nest:
+            for name, port in self.inputs.items():
+                self.builder.ExportInput(port, name)
+            for name, port in self.outputs.items():
+                self.builder.ExportOutput(port, name)
+            diagram = self.builder.Build()
+            diagram.set_name(self.name)
+            self.diagram = self.parent.AddSystem(diagram)
+        return self
+
+    def GetInputPort(self, name):
+        return self.diagram.GetInputPort(name) if self.nest else self.inputs[name]
+
+    def GetOutputPort(self, name):
+        return self.diagram.GetOutputPort(name) if self.nest else self.outputs[name]
+
+    def GetSubsystemByName(self, name):
+        return self.diagram.GetSubsystemByName(name) if self.nest else self.systems[name]
 
 
-def _split(b, port, parts, names):
-    """Demultiplex `port` into named exported outputs of the given sizes."""
-    demux = b.AddSystem(Demultiplexer(list(parts)))
-    b.Connect(port, demux.get_input_port(0))
+def _split(g, port, parts, names):
+    """Demultiplex `port` into named outputs of the group, of the given sizes."""
+    demux = g.add(Demultiplexer(list(parts)))
+    g.builder.Connect(port, demux.get_input_port(0))
     for i, name in enumerate(names):
-        b.ExportOutput(demux.get_output_port(i), name)
+        g.outputs[name] = demux.get_output_port(i)
 
 
 def plant_output_groups(blocks) -> dict[str, tuple[str, ...]]:
@@ -38,36 +70,36 @@ def plant_output_groups(blocks) -> dict[str, tuple[str, ...]]:
             "modal_coordinates": coords + tuple(f"{c}.rate" for c in coords)}
 
 
-def modal_plant(blocks):
-    """Diagram "modal_plant": the sampled plant (AffineSystem, plant.ModalPlant), input `forces` (F);
-    outputs `sensor_readings` (S, filtered, m), `array_motion` (6A), `modal_coordinates` (2 n_eta) and
-    `outputs` (all three stacked, for one logger)."""
+def modal_plant(blocks, parent, nest=True) -> Group:
+    """Group "modal_plant": the sampled plant (AffineSystem "modal_dynamics", plant.ModalPlant), input
+    `forces` (F); outputs `sensor_readings` (S, filtered, m), `array_motion` (6A), `modal_coordinates`
+    (2 n_eta) and `outputs` (all three stacked, for one logger)."""
     p = blocks.plant
     C = np.vstack([p.plant.C_sensors, p.plant.C_arrays, p.plant.C_modal])
-    b = DiagramBuilder()
-    sys = b.AddSystem(AffineSystem(p.Ad, p.Bd, p.gd, C, np.zeros((C.shape[0], p.Bd.shape[1])), np.zeros(C.shape[0]),
-                                   p.dt))
-    sys.set_name("modal_dynamics")
-    b.ExportInput(sys.get_input_port(0), "forces")
+    g = Group(parent, "modal_plant", nest)
+    sys = g.add(AffineSystem(p.Ad, p.Bd, p.gd, C, np.zeros((C.shape[0], p.Bd.shape[1])), np.zeros(C.shape[0]), p.dt),
+                "modal_dynamics")
+    g.inputs["forces"] = sys.get_input_port(0)
     groups = plant_output_groups(blocks)
-    _split(b, sys.get_output_port(0), [len(v) for v in groups.values()], list(groups))
-    b.ExportOutput(sys.get_output_port(0), "outputs")
-    return _named(b, "modal_plant")
+    _split(g, sys.get_output_port(0), [len(v) for v in groups.values()], list(groups))
+    g.outputs["outputs"] = sys.get_output_port(0)
+    return g.finish()
 
 
-def setpoints(times, noise, reference, feedforward):
+def setpoints(times, noise, reference, feedforward, parent, nest=True) -> Group:
     """Diagram "setpoints": one C++ TrajectorySource (first-order hold) of the pre-drawn unit sensor noise
     (T, S), the controller reference (T, n_c) and the feedforward efforts (T, n_c); outputs `noise`,
-    `reference`, `feedforward`."""
+    `reference`, `feedforward`, and `all` (the three stacked)."""
     values = np.hstack([noise, reference, feedforward])
     if len(times) < 2:
         times, values = np.array([0.0, 1.0]), np.vstack([values, values])
-    b = DiagramBuilder()
-    src = b.AddSystem(TrajectorySource(PiecewisePolynomial.FirstOrderHold(times, values.T)))
-    src.set_name("trajectory")
-    _split(b, src.get_output_port(0), [noise.shape[1], reference.shape[1], feedforward.shape[1]],
-           ["noise", "reference", "feedforward"])
-    return _named(b, "setpoints")
+    g = Group(parent, "setpoints", nest)
+    src = g.add(TrajectorySource(PiecewisePolynomial.FirstOrderHold(times, values.T)), "trajectory")
+    if nest:  # the structured Diagram uses the parts; the fast path only the stacked vector
+        _split(g, src.get_output_port(0), [noise.shape[1], reference.shape[1], feedforward.shape[1]],
+               ["noise", "reference", "feedforward"])
+    g.outputs["all"] = src.get_output_port(0)
+    return g.finish()
 
 
 class SensorReadout(LeafSystem):
@@ -96,50 +128,48 @@ class SensorReadout(LeafSystem):
         output.SetFromVector(self._out)
 
 
-def linear_sensors(model: SensorModel):
-    """Diagram "sensors" of the all-linear option: measurements = readings + diag(noise_rms) noise (C++)."""
+def linear_sensors(model: SensorModel, parent) -> Group:
+    """Group "sensors" of the structured all-linear option: measurements = readings + diag(noise_rms)
+    noise (C++)."""
     n = len(model.names)
-    b = DiagramBuilder()
-    gain = b.AddSystem(MatrixGain(np.diag(model.noise_rms)))
-    add = b.AddSystem(Adder(2, n))
-    b.ExportInput(add.get_input_port(0), "sensor_readings")
-    b.ExportInput(gain.get_input_port(0), "noise")
-    b.Connect(gain.get_output_port(0), add.get_input_port(1))
-    b.ExportOutput(add.get_output_port(0), "measurements")
-    return _named(b, "sensors")
+    g = Group(parent, "sensors", True)
+    gain = g.add(MatrixGain(np.diag(model.noise_rms)))
+    add = g.add(Adder(2, n))
+    g.inputs["sensor_readings"], g.inputs["noise"] = add.get_input_port(0), gain.get_input_port(0)
+    g.builder.Connect(gain.get_output_port(0), add.get_input_port(1))
+    g.outputs["measurements"] = add.get_output_port(0)
+    return g.finish()
 
 
-def fused_controller(blocks):
-    """Diagram "controller" (fast path): T_y, the SISO bank and T_u fused into one LinearSystem.
+def fused_controller(blocks, noise_rms, parent) -> Group:
+    """Group "controller" (fast path, added flat): T_y, the SISO bank and T_u fused into one LinearSystem.
 
-    Inputs `measurements` (S), `reference` (n_c), `feedforward` (n_c); output `force_command` (F) =
-    T_u (C(r - T_y y) + u_ff); `inputs` is its stacked input (logged)."""
+    Inputs `measurements` (S) and `setpoints` (S unit noise samples, reference n_c, feedforward n_c);
+    output `force_command` (F) = T_u (C(r - T_y (y + diag(noise_rms) w)) + u_ff), so the linear option
+    adds the sensor noise here at no cost (noise_rms = 0 when a read-out upstream added it); `inputs`
+    is its stacked input [y, w, r, u_ff] (logged)."""
     A, B, C, D = blocks.controller_bank()
     Ty, Tu, n, ns = blocks.T_y, blocks.T_u, blocks.n_c, blocks.n_s
-    E = np.hstack([-Ty, np.eye(n), np.zeros((n, n))])  # e = E v, v = [y, r, u_ff]
-    F = np.hstack([np.zeros((n, ns + n)), np.eye(n)])  # u_ff = F v
-    b = DiagramBuilder()
-    mux = b.AddSystem(Multiplexer([ns, n, n]))
-    lin = b.AddSystem(LinearSystem(A, B @ E, Tu @ C, Tu @ (D @ E + F), blocks.dt))
-    lin.set_name("decoupling_bank_recoupling")
-    for i, name in enumerate(("measurements", "reference", "feedforward")):
-        b.ExportInput(mux.get_input_port(i), name)
-    b.Connect(mux.get_output_port(0), lin.get_input_port(0))
-    b.ExportOutput(lin.get_output_port(0), "force_command")
-    b.ExportOutput(mux.get_output_port(0), "inputs")
-    return _named(b, "controller")
+    E = np.hstack([-Ty, -Ty @ np.diag(noise_rms), np.eye(n), np.zeros((n, n))])  # e = E v
+    F = np.hstack([np.zeros((n, 2 * ns + n)), np.eye(n)])  # u_ff = F v
+    g = Group(parent, "controller", False)
+    mux = g.add(Multiplexer([ns, ns + 2 * n]), "inputs")
+    lin = g.add(LinearSystem(A, B @ E, Tu @ C, Tu @ (D @ E + F), blocks.dt), "decoupling_bank_recoupling")
+    g.inputs["measurements"], g.inputs["setpoints"] = mux.get_input_port(0), mux.get_input_port(1)
+    g.builder.Connect(mux.get_output_port(0), lin.get_input_port(0))
+    g.outputs["force_command"], g.outputs["inputs"] = lin.get_output_port(0), mux.get_output_port(0)
+    return g.finish()
 
 
-def error_block(n_c):
-    """Diagram "error": `error` = `reference` - `decoupled` (n_c each), a C++ MatrixGain [I, -I]."""
-    b = DiagramBuilder()
-    mux = b.AddSystem(Multiplexer([n_c, n_c]))
-    gain = b.AddSystem(MatrixGain(np.hstack([np.eye(n_c), -np.eye(n_c)])))
-    b.ExportInput(mux.get_input_port(0), "reference")
-    b.ExportInput(mux.get_input_port(1), "decoupled")
-    b.Connect(mux.get_output_port(0), gain.get_input_port(0))
-    b.ExportOutput(gain.get_output_port(0), "error")
-    return _named(b, "error")
+def error_block(n_c, parent) -> Group:
+    """Group "error": `error` = `reference` - `decoupled` (n_c each), a C++ MatrixGain [I, -I]."""
+    g = Group(parent, "error", True)
+    mux = g.add(Multiplexer([n_c, n_c]))
+    gain = g.add(MatrixGain(np.hstack([np.eye(n_c), -np.eye(n_c)])))
+    g.inputs["reference"], g.inputs["decoupled"] = mux.get_input_port(0), mux.get_input_port(1)
+    g.builder.Connect(mux.get_output_port(0), gain.get_input_port(0))
+    g.outputs["error"] = gain.get_output_port(0)
+    return g.finish()
 
 
 def siso_controllers(blocks):
@@ -160,12 +190,10 @@ def matrix_gain(matrix, name):
     return sys
 
 
-def linear_actuators(blocks):
-    """Diagram "actuators" of the all-linear option: every force channel's pipeline (computation delay +
-    current loop) as one LinearSystem; input `force_command`, output `forces`."""
-    b = DiagramBuilder()
-    sys = b.AddSystem(LinearSystem(*blocks.actuator_bank(), blocks.dt))
-    sys.set_name("actuator_pipeline")
-    b.ExportInput(sys.get_input_port(0), "force_command")
-    b.ExportOutput(sys.get_output_port(0), "forces")
-    return _named(b, "actuators")
+def linear_actuators(blocks, parent, nest=True) -> Group:
+    """Group "actuators" of the all-linear option: every force channel's pipeline (computation delay +
+    current loop) as one LinearSystem "actuator_pipeline"; input `force_command`, output `forces`."""
+    g = Group(parent, "actuators", nest)
+    sys = g.add(LinearSystem(*blocks.actuator_bank(), blocks.dt), "actuator_pipeline")
+    g.inputs["force_command"], g.outputs["forces"] = sys.get_input_port(0), sys.get_output_port(0)
+    return g.finish()
