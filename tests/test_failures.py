@@ -119,3 +119,12 @@ def test_sigterm_leaves_no_partial_output_set(tmp_path):
     assert proc.wait(timeout=120) == 130, rest
     assert "interrupted" in rest and "Traceback" not in rest
     assert list(out.iterdir()) == []  # neither finished nor partial files
+
+
+@pytest.mark.parametrize("name", ["../../ESCAPE", "/tmp/abs", ".hidden", "a b"])
+def test_scenario_names_cannot_leave_the_output_folder(tmp_path, capsys, name):
+    settings = tmp_path / "s.toml"
+    settings.write_text(SHORT.replace('name = "step_move"', f'name = "{name}"'))
+    code, _, err = run_cli(["simulate", str(settings), "--design", PROPOSED, "--out", str(tmp_path / "out")], capsys)
+    assert code == 2 and "'name'" in err and "letters, digits" in err
+    assert not (tmp_path / "out").exists()
