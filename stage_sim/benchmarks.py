@@ -172,5 +172,31 @@ def bench_codesign(design_path, repeat=1):
     return out
 
 
-CASES = {"fe": bench_fe, "closed_loop": bench_closed_loop, "scan": bench_scan, "playback": bench_playback,
+def bench_fe_calculix(design_path, repeat=3, n_modes=20):
+    """Cold modal solve of the default mesh (no cache) against CalculiX on the identical exported mesh
+    (S4 shells, the same 6 + n_modes eigenpairs), medians; skipped when `ccx` is not installed."""
+    import shutil
+    import subprocess
+    import tempfile
+
+    from .config import load_design
+    from .fem import modal_analysis
+    from .fem.export import write_inp
+    from .geometry import build_stage
+
+    design = load_design(design_path)
+    stage = build_stage(design)
+    ours, _ = _median_time(lambda: modal_analysis(stage, n_modes, cache=False), repeat)
+    out = {"case": "fe_vs_calculix", "design": str(design_path), "n_modes": n_modes, "ours_s_median": ours}
+    ccx = shutil.which("ccx")
+    if ccx is None:
+        return {**out, "calculix": "ccx not installed"}
+    with tempfile.TemporaryDirectory() as tmp:
+        write_inp(f"{tmp}/stage.inp", design, stage.shell_mesh, n_modes)
+        run = (lambda: subprocess.run([ccx, "-i", "stage"], cwd=tmp, capture_output=True, check=True, timeout=600))
+        theirs, _ = _median_time(run, repeat)
+    return {**out, "calculix_s_median": theirs, "ratio_ours_to_calculix": ours / theirs, "repeat": repeat}
+
+
+CASES = {"fe": bench_fe, "fe_calculix": bench_fe_calculix, "closed_loop": bench_closed_loop, "scan": bench_scan, "playback": bench_playback,
          "codesign": bench_codesign}
