@@ -132,3 +132,30 @@ def test_margins_against_python_control(tmp_path, blocks):
         assert pm == pytest.approx(ours["phase_margin_deg"], abs=0.3), (ch, pm, ours)
         assert 20 * np.log10(gm) == pytest.approx(20 * np.log10(ours["gain_margin"]), abs=0.2) or \
             20 * np.log10(gm) == pytest.approx(20 * np.log10(ours["lower_gain_margin"]), abs=0.2), (ch, gm, ours)
+
+
+def test_mimo_sensitivity_peak_against_python_control(tmp_path, blocks):
+    """python-control on the exported MIMO plant and controller bank: S = (I + P K)^-1 from its own
+    feedback interconnection, its largest singular value over our frequency grid equals our MIMO
+    sensitivity peak (relative 1e-6), and its frequency response of P equals ours (1e-9 of the matrix
+    norm at each frequency: the cross terms are 1e-6 ... 1e-13 of the diagonal, round-off at their level)."""
+    import control
+
+    from stage_sim.control.loops import export_loops, mimo_stability
+
+    b = blocks["proposed"]
+    path = tmp_path / "loops.npz"
+    export_loops(path, b)
+    data = np.load(path)
+    dt = float(data["dt"])
+    P = control.ss(*(data[f"mimo_plant_{m}"] for m in "ABCD"), dt)
+    K = control.ss(*(data[f"mimo_controller_{m}"] for m in "ABCD"), dt)
+    n = b.n_c
+    S = control.feedback(control.ss([], [], [], np.eye(n), dt), control.series(K, P))
+    omega = frequency_grid(b)
+    z = np.exp(1j * omega * dt)
+    theirs, ours = np.moveaxis(P(z), -1, 0), b.frequency_response(omega)
+    err = np.linalg.norm(theirs - ours, axis=(1, 2)) / np.linalg.norm(ours, axis=(1, 2))
+    assert err.max() < 1e-9
+    sigma = np.linalg.svd(np.moveaxis(S(z), -1, 0), compute_uv=False)[:, 0]
+    assert sigma.max() == pytest.approx(mimo_stability(b)["mimo_ms"], rel=1e-6)

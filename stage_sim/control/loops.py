@@ -157,6 +157,18 @@ class LoopBlocks:
         """P_kk(e^{jwT}) of channel_plant(k) on omega (rad/s)."""
         return ss_response(self.channel_plant(k), omega, self.dt)
 
+    def mimo_plant(self):
+        """Discrete (A, B, C, D) of the decoupled MIMO plant, channel efforts (n_c) -> decoupled readings
+        (n_c): actuator bank, sampled plant and sensor filters, T_y and T_u; state [plant, actuators].
+        Its frequency response is frequency_response()."""
+        p = self.plant
+        Aa, Ba, Ca, Da = self.actuator_bank()
+        npl, na = p.Ad.shape[0], Aa.shape[0]
+        A = np.block([[p.Ad, p.Bd @ Ca], [np.zeros((na, npl)), Aa]])
+        B = np.vstack([p.Bd @ Da @ self.T_u, Ba @ self.T_u])
+        C = np.hstack([self.T_y @ p.plant.C_sensors, np.zeros((self.n_c, na))])
+        return A, B, C, np.zeros((self.n_c, self.n_c))
+
     def frequency_response(self, omega):
         """G(e^{jwT}) (F, n_c, n_c): decoupled plant from channel efforts to decoupled readings."""
         p = self.plant
@@ -223,14 +235,18 @@ def loop_table(design, hardware, blocks=None):
 
 
 def export_loops(path, blocks):
-    """NPZ with every channel's SISO plant and controller (discrete A, B, C, D; dt), plus T_y, T_u (with
-    their row and column names) and the MIMO closed-loop matrix, so another tool (python-control, MATLAB)
-    can recompute the margins."""
+    """NPZ with every channel's SISO plant and controller (discrete A, B, C, D; dt), the full MIMO plant
+    and controller bank (`mimo_plant_*`, `mimo_controller_*`: channel efforts -> decoupled readings, and
+    back), T_y, T_u (with their row and column names) and the MIMO closed-loop matrix, so another tool
+    (python-control, MATLAB) can recompute the margins and the MIMO sensitivity peak."""
     from ..io import write_npz
 
     data = {"dt": blocks.dt, "channels": np.array(blocks.channels), "T_y": blocks.T_y, "T_u": blocks.T_u,
             "sensors": np.array(blocks.sensor_names), "force_channels": np.array(blocks.force_names),
             "closed_loop_A": blocks.closed_loop_matrix()}
+    for tag, ss in (("mimo_plant", blocks.mimo_plant()), ("mimo_controller", blocks.controller_bank())):
+        for m, mat in zip("ABCD", ss):
+            data[f"{tag}_{m}"] = mat
     for k, name in enumerate(blocks.channels):
         for tag, ss in (("plant", blocks.channel_plant(k)), ("controller", discrete_state_space(blocks.controllers[k], blocks.dt))):
             for m, mat in zip("ABCD", ss):
