@@ -107,6 +107,7 @@ def cmd_modes(args):
 # ----------------------------------------------------------------------------------------------
 def cmd_loops(args):
     from .config import load_design, load_hardware
+    from .control.decoupling import channel_names
     from .control.loops import export_loops, loop_gains
     from .pipeline import evaluate
     from .present import loops_text
@@ -116,7 +117,7 @@ def cmd_loops(args):
     for option, path, suffixes in (("--export", args.export, (".npz",)), ("--plot", args.plot, (".png",))):
         if path:
             _check_output(path, suffixes, option)
-    known = set().union(*(set(_channels(d)) for d in designs))
+    known = set().union(*(set(channel_names(d)) for d in designs))
     for ch in args.channels:
         if ch not in known:
             raise ModelError("<command line>", "--channels", ch, f"one of {sorted(known)}")
@@ -136,12 +137,6 @@ def cmd_loops(args):
         plot_loop_gains(args.plot, curves, channels=tuple(args.channels))
         _progress(f"[loops] wrote {args.plot}")
     _emit(args, results, loops_text(results))
-
-
-def _channels(design):
-    from .control.decoupling import channel_names
-
-    return channel_names(design)
 
 
 def _suffixed(path, name):

@@ -86,6 +86,14 @@ def updated_modes(omegas, design):
     return np.asarray(omegas) * scale, zetas
 
 
+def set_flexible_modes(A, ne, omegas, zetas):
+    """Write the flexible modes' stiffness -w^2 and damping -2 zeta w into the plant matrix A (in place):
+    the rows of the flexible accelerations, x = [eta (ne), eta', sensor states]."""
+    idx = np.arange(6, ne)
+    A[ne + idx, idx] = -np.asarray(omegas) ** 2
+    A[ne + idx, ne + idx] = -2 * np.asarray(zetas) * np.asarray(omegas)
+
+
 def build_plant(model, design, hardware, n_modes=None):
     """ModalPlant with the first n_modes (default design.control.n_modes) flexible modes."""
     n = n_modes or design.control.n_modes
@@ -110,8 +118,7 @@ def build_plant(model, design, hardware, n_modes=None):
     nx = 2 * ne + n_s
     A = np.zeros((nx, nx))
     A[:ne, ne:2 * ne] = np.eye(ne)
-    A[ne + 6:2 * ne, 6:ne] = -np.diag(omegas**2)
-    A[ne + 6:2 * ne, ne + 6:2 * ne] = -np.diag(2 * zetas * omegas)
+    set_flexible_modes(A, ne, omegas, zetas)
     A[2 * ne:, :ne] = bandwidth[:, None] * S_eta
     A[2 * ne:, 2 * ne:] = -np.diag(bandwidth)
     B = np.zeros((nx, n_f))

@@ -158,7 +158,7 @@ def _convert(tp, value, s: Spec, file, key):
     return _scalar(tp, value, s, file, key)
 
 
-def load_table(cls, data, file, key: str = "", context: dict | None = None):
+def load_table(cls, data, file, key: str = "") -> object:
     """Validate `data` (a parsed TOML table) against the schema dataclass `cls`; returns an instance."""
     if not isinstance(data, dict):
         raise ModelError(file, key or "<root>", data, "expected a table")

@@ -246,7 +246,7 @@ def check_setpoint(design, hardware, profile, name):
 def run(design, hardware, scenario: Scenario, blocks, progress=None) -> SimulationLog:
     """Simulate the tuned `blocks` (control.loops.LoopBlocks); returns a SimulationLog (signals sampled
     every controller period)."""
-    warnings = check_setpoint(design, hardware, scenario.profile, scenario.name)
+    check_setpoint(design, hardware, scenario.profile, scenario.name)  # refuses collisions before the run
     diagram, logs, info = build_closed_loop(design, hardware, scenario, blocks)
     sim = Simulator(diagram)
     context = sim.get_mutable_context()
@@ -310,7 +310,7 @@ def run(design, hardware, scenario: Scenario, blocks, progress=None) -> Simulati
     return SimulationLog(design.path, scenario.name, blocks.channels, times, groups, wall,
                          {"profile": profile, "blocks": blocks, "sensors": info["sensors"], "diagram": diagram,
                           "first_step_s": first_step, "simulated_s": scenario.duration - blocks.dt,
-                          "outside_travel": travel or warnings})
+                          "outside_travel": travel})
 
 
 # ----------------------------------------------------------------------------------------------

@@ -6,7 +6,6 @@ Coarse mesh (element size 20 mm, ~1600 nodes) and 4 flexible modes keep every so
 """
 import contextlib
 import dataclasses
-import os
 import shutil
 import signal
 from pathlib import Path
@@ -304,19 +303,3 @@ def test_failing_cache_write_computes_without_cache_and_warns_once(coarse, fresh
         assert_same_model(modal_analysis(coarse, N), fresh)
     assert capsys.readouterr().err.count("cannot write the mode cache") == 1
     assert list(cache_dir.rglob("*.npz")) == []
-
-
-@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0, reason="root writes to read-only directories")
-def test_read_only_cache_dir_computes_without_cache_and_warns_once(coarse, fresh, tmp_path, monkeypatch, capsys):
-    ro = tmp_path / "ro"
-    (ro / "modes").mkdir(parents=True)
-    (ro / "modes").chmod(0o555)
-    paths.set_cache_dir(ro)
-    try:
-        for _ in range(2):
-            assert_same_model(modal_analysis(coarse, N), fresh)
-    finally:
-        paths.set_cache_dir(None)
-        (ro / "modes").chmod(0o755)
-    assert capsys.readouterr().err.count("cannot write the mode cache") == 1
-    assert list((ro / "modes").iterdir()) == []

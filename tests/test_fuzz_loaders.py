@@ -65,7 +65,7 @@ def test_mutated_files_load_or_name_file_and_key(tmp_path, which):
     outcomes = {"loaded": 0, "refused": 0}
     for case in range(N_CASES):
         mutated = mutate(text, rng)
-        path = tmp_path / ("materials.toml" if which == "materials" else f"case.toml")
+        path = tmp_path / ("materials.toml" if which == "materials" else "case.toml")
         (path.write_bytes if isinstance(mutated, bytes) else path.write_text)(mutated)
         try:
             loader(path)

@@ -4,7 +4,6 @@ The tuned LoopBlocks of the proposed design are built once per module (the slow 
 stated where they are used, with their reasons.
 """
 import json
-import shutil
 import subprocess
 import time
 
@@ -523,7 +522,6 @@ def _write_rows(path, rows):
                               for v in row) + "\n")
 
 
-@pytest.mark.skipif(shutil.which("gcc") is None, reason="needs the system C compiler")
 def test_c_export_matches_python(tmp_path, blocks, spec, proposed_design, hardware):
     """The generated C99 compiles warning-free (-std=c99 -Wall -Wextra -Werror -pedantic -O2) and
     reproduces the Python controller to 1e-9 of the output scale (both evaluate the same sections in

@@ -217,9 +217,8 @@ def mimo_stability(blocks):
     return {"spectral_radius": rho, "stable": rho < 1.0, "mimo_ms": float(sigma.max())}
 
 
-def loop_table(design, hardware, blocks=None):
-    """Per channel: bandwidth, Ms, gain margin, phase margin (plus the MIMO check). Public API."""
-    blocks = blocks or loop_blocks(design, hardware)
+def loop_table(design, hardware, blocks: LoopBlocks) -> dict:
+    """Per channel of tuned `blocks`: bandwidth, Ms, gain margin, phase margin (plus the MIMO check)."""
     omega, L, _, _ = loop_gains(blocks)
     rows = []
     for k, name in enumerate(blocks.channels):

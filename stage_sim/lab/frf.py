@@ -531,7 +531,7 @@ def perturbed_blocks(blocks, freq_scale=1.0, damping=None):
     model's). The modal plant's stiffness and damping entries are changed (mass-normalized modes: a
     stiffness change keeps the mode shapes) and it is sampled again (plant.discretize); T_y, T_u, the
     controllers and the actuator pipeline stay the nominal ones, as on the real stage."""
-    from ..plant import discretize
+    from ..plant import discretize, set_flexible_modes
 
     cp = blocks.plant.plant
     n = cp.omegas.size
@@ -544,11 +544,8 @@ def perturbed_blocks(blocks, freq_scale=1.0, damping=None):
     if zeta.shape != (n,) or np.any(zeta <= 0) or np.any(zeta >= 1):
         raise ValueError(f"damping: a ratio in (0, 1), scalar or {n} of them")
     w = cp.omegas * scale
-    ne = cp.n_eta
     A = cp.A.copy()
-    idx = np.arange(6, ne)
-    A[ne + idx, idx] = -w**2
-    A[ne + idx, ne + idx] = -2 * zeta * w
+    set_flexible_modes(A, cp.n_eta, w, zeta)
     plant = dataclasses.replace(cp, A=A, omegas=w, damping_ratios=zeta)
     return dataclasses.replace(blocks, plant=discretize(plant, blocks.dt))
 
