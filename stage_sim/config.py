@@ -292,6 +292,16 @@ class Amplifier:
     current_loop_bandwidth: float = param("closed current-loop bandwidth", "rad/s", 0.0, 1e7, lo_open=True)
 
 
+COMMUTATION_LAWS = ("map", "fundamental")
+
+
+@dataclass(frozen=True)
+class Commutation:
+    law: str = param("phase currents for the commanded thrust and vertical force: 'map' (minimum-norm inverse "
+                     "of the magpylib force map at the measured position and gap) or 'fundamental' (inverse "
+                     "Park of the infinite array's fundamental)", choices=COMMUTATION_LAWS, default="map")
+
+
 @dataclass(frozen=True)
 class Sampling:
     frequency: float = param("controller sample rate", "Hz", 100.0, 1e6)
@@ -310,6 +320,7 @@ class Hardware:
     amplifier: Amplifier = param("PA12 amplifiers, one per phase")
     sensor_types: dict[str, SensorType] = param("sensor types the designs' [[sensors]] refer to")
     sampling: Sampling = param("controller timing")
+    commutation: Commutation = param("commutation law of the controller", default=Commutation())
     path: str = param("the file this was read from", derived=True, default="<memory>")
     stator_material: Material = param("resolved", derived=True, default=None)
 

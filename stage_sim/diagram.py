@@ -122,8 +122,8 @@ def build_closed_loop(design, hardware, scenario: Scenario, blocks):
     logs maps names to VectorLogSinks, logged every controller period: `plant` (the modal plant's
     stacked outputs, systems.loop.plant_output_groups), `controller_input` ([measurements S, reference
     n_c, feedforward n_c]; the fused path also logs the unit noise S after the measurements, and its
-    linear option the noise-free readings, the noise being added in the controller) and `actuator` (nonlinear: forces F, phase currents, voltages, saturation
-    flags; linear: forces F). info carries the blocks, the profile, the systems whose contexts a caller
+    linear option the noise-free readings, the noise being added in the controller) and `actuator`
+    (nonlinear: the wrench 6A, phase currents, voltages, saturation flags; linear: the wrench 6A). info carries the blocks, the profile, the systems whose contexts a caller
     sets (initial states) and the names of every logged column (`log_names`).
     """
     _check(design, hardware, scenario)
@@ -172,7 +172,7 @@ def build_closed_loop(design, hardware, scenario: Scenario, blocks):
     if linear:
         act = blocks_lib.linear_actuators(blocks, b, nest=not fused)
         b.Connect(command, act.GetInputPort("force_command"))
-        forces = telemetry = act.GetOutputPort("forces")
+        wrench = telemetry = act.GetOutputPort("wrench")
         actuator_systems = {"actuators": act.GetSubsystemByName("actuator_pipeline")}
     elif fused:
         from .systems.actuators import ActuatorChain
@@ -181,13 +181,13 @@ def build_closed_loop(design, hardware, scenario: Scenario, blocks):
         act.set_name("actuator_chain")
         b.Connect(command, act.GetInputPort("force_command"))
         b.Connect(motion, act.GetInputPort("array_motion"))
-        forces, telemetry = act.GetOutputPort("forces"), act.GetOutputPort("telemetry")
+        wrench, telemetry = act.GetOutputPort("wrench"), act.GetOutputPort("telemetry")
         actuator_systems = {"chain": act}
     else:
-        forces, telemetry, actuator_systems, holds = _structured_actuators(b, design, hardware, command, motion, dt)
+        wrench, telemetry, actuator_systems, holds = _structured_actuators(b, design, hardware, command, motion, dt)
     if scenario.disturbance is not None:
-        forces = _add_disturbance(b, forces, scenario.disturbance, profile, n_f)
-    b.Connect(forces, plant.GetInputPort("forces"))
+        wrench = _add_disturbance(b, design, wrench, scenario.disturbance, profile, n_f)
+    b.Connect(wrench, plant.GetInputPort("wrench"))
 
     logs = {"plant": LogVectorOutput(plant.GetOutputPort("outputs"), b, dt),
             "controller_input": LogVectorOutput(controller_input, b, dt),
@@ -265,17 +265,20 @@ def _structured_actuators(b, design, hardware, command, motion, dt):
     b.Connect(motion, hold.get_input_port(0))
     b.Connect(hold.get_output_port(0), hal.GetInputPort("array_motion"))
     b.Connect(pa12.GetOutputPort("currents"), hal.GetInputPort("currents"))
-    tel = b.AddSystem(Multiplexer([com.model.n_forces] + [com.model.n_phases] * 3))
+    tel = b.AddSystem(Multiplexer([com.model.n_wrench] + [com.model.n_phases] * 3))
     tel.set_name("actuator_telemetry")
-    for i, port in enumerate((hal.GetOutputPort("forces"), pa12.GetOutputPort("currents"),
+    for i, port in enumerate((hal.GetOutputPort("wrench"), pa12.GetOutputPort("currents"),
                               pa12.GetOutputPort("voltages"), pa12.GetOutputPort("saturated"))):
         b.Connect(port, tel.get_input_port(i))
-    return (hal.GetOutputPort("forces"), tel.get_output_port(0), {"pa12": pa12, "halbach": hal, "commutation": com},
+    return (hal.GetOutputPort("wrench"), tel.get_output_port(0), {"pa12": pa12, "halbach": hal, "commutation": com},
             [hold])
 
 
-def _add_disturbance(b, forces, disturbance, profile, n_f):
-    """forces + a sampled external force-channel disturbance (a TrajectorySource, first-order hold)."""
+def _add_disturbance(b, design, wrench, disturbance, profile, n_f):
+    """wrench + a sampled external force-channel disturbance, each channel's force along its axis at the
+    array centre (instruments.channel_wrench; a TrajectorySource, first-order hold)."""
+    from .instruments import channel_wrench
+
     from pydrake.systems.primitives import TrajectorySource
     from pydrake.trajectories import PiecewisePolynomial
 
@@ -285,19 +288,20 @@ def _add_disturbance(b, forces, disturbance, profile, n_f):
         raise ModelError("<scenario>", "disturbance", "non-finite", "the disturbance must return finite forces (N)")
     if len(t) < 2:
         t, values = np.array([0.0, 1.0]), np.vstack([values, values])
+    values = values @ channel_wrench(design).T
     src = b.AddSystem(TrajectorySource(PiecewisePolynomial.FirstOrderHold(t, values.T)))
     src.set_name("disturbance")
-    add = b.AddSystem(Adder(2, n_f))
+    add = b.AddSystem(Adder(2, values.shape[1]))
     add.set_name("disturbance_sum")
-    b.Connect(forces, add.get_input_port(0))
+    b.Connect(wrench, add.get_input_port(0))
     b.Connect(src.get_output_port(0), add.get_input_port(1))
     return add.get_output_port(0)
 
 
 def _telemetry_names(design, linear):
-    from .instruments import force_names, telemetry_names
+    from .instruments import telemetry_names, wrench_names
 
-    return force_names(design) if linear else telemetry_names(design)
+    return wrench_names(design) if linear else telemetry_names(design)
 
 
 def diagram_svg(diagram, max_depth: int = 1) -> str:

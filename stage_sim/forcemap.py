@@ -495,18 +495,13 @@ def evaluate(table, u, v, gap):
 
 
 @njit(cache=True)
-def commutate(table, f_thrust, f_vertical, u, v, gap):
-    """(currents (3,), ok): minimum-norm phase currents i = A^T (A A^T)^-1 f giving the thrust Fu and
-    vertical force Fz f = (f_thrust, f_vertical) (N), A = the (2, 3) Fu, Fz rows of the map at (u, v, gap)
-    (Moore-Penrose pseudo-inverse); ok = False (currents NaN) off the grid."""
-    vals = np.empty(18)
-    currents = np.empty(3)
-    if not evaluate_into(table, u, v, gap, vals):
-        currents[:] = np.nan
-        return currents, False
+def min_norm_currents(rows, t0, z0, stride, f_thrust, f_vertical, out):
+    """Write into out (3,) the minimum-norm phase currents i = A^T (A A^T)^-1 f (Moore-Penrose) for
+    f = (f_thrust, f_vertical), A = [rows[t0 + stride p]; rows[z0 + stride p]] (p = 0, 1, 2): the thrust
+    and vertical force per ampere of each phase."""
     aa = ab = bb = 0.0
     for p in range(3):
-        a, b = vals[6 * p], vals[6 * p + 2]
+        a, b = rows[t0 + stride * p], rows[z0 + stride * p]
         aa += a * a
         ab += a * b
         bb += b * b
@@ -514,7 +509,20 @@ def commutate(table, f_thrust, f_vertical, u, v, gap):
     y1 = (bb * f_thrust - ab * f_vertical) / det
     y2 = (aa * f_vertical - ab * f_thrust) / det
     for p in range(3):
-        currents[p] = y1 * vals[6 * p] + y2 * vals[6 * p + 2]
+        out[p] = y1 * rows[t0 + stride * p] + y2 * rows[z0 + stride * p]
+
+
+@njit(cache=True)
+def commutate(table, f_thrust, f_vertical, u, v, gap):
+    """(currents (3,), ok): minimum-norm phase currents giving the thrust Fu and vertical force Fz
+    (f_thrust, f_vertical) (N) with the Fu, Fz rows of the map at (u, v, gap); ok = False (currents NaN)
+    off the grid."""
+    vals = np.empty(18)
+    currents = np.empty(3)
+    if not evaluate_into(table, u, v, gap, vals):
+        currents[:] = np.nan
+        return currents, False
+    min_norm_currents(vals, 0, 2, 6, f_thrust, f_vertical, currents)
     return currents, True
 
 

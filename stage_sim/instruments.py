@@ -199,11 +199,20 @@ def phase_names(design) -> tuple[str, ...]:
     return tuple(f"{a.name}.phase_{p}" for a in design.arrays for p in a.phases)
 
 
+WRENCH_COMPONENTS = ("force_x", "force_y", "force_z", "torque_x", "torque_y", "torque_z")
+
+
+def wrench_names(design) -> tuple[str, ...]:
+    """The actuators' wrench on the stage: force (N) and torque (N m, about the array centre) of each
+    array in stage axes, in that order."""
+    return tuple(f"{a.name}.{c}" for a in design.arrays for c in WRENCH_COMPONENTS)
+
+
 def telemetry_names(design) -> tuple[str, ...]:
-    """Actuator telemetry: the force channels, then every phase's period-average current (A),
-    end-of-period voltage (V) and saturation flag (1.0 when a limit bound)."""
+    """Actuator telemetry: the wrench, then every phase's period-average current (A), end-of-period
+    voltage (V) and saturation flag (1.0 when a limit bound)."""
     phases = phase_names(design)
-    return (force_names(design) + tuple(f"{p}.current" for p in phases) + tuple(f"{p}.voltage" for p in phases)
+    return (wrench_names(design) + tuple(f"{p}.current" for p in phases) + tuple(f"{p}.voltage" for p in phases)
             + tuple(f"{p}.saturated" for p in phases))
 
 
@@ -213,13 +222,14 @@ def motion_names(design) -> tuple[str, ...]:
     return tuple(disp + [n.replace(".d", ".v") for n in disp])
 
 
-def force_directions(design) -> np.ndarray:
-    """(3A, 2A) D: stacked 3D force vectors at the arrays per unit force channel."""
+def channel_wrench(design) -> np.ndarray:
+    """(6A, 2A) the wrench of a unit force along each force channel's axis (thrust axis, vertical) acting
+    at the array centre, no torque: the ideal actuator (and how a force-channel disturbance acts)."""
     n = len(design.arrays)
-    D = np.zeros((3 * n, 2 * n))
+    D = np.zeros((6 * n, 2 * n))
     for k, axis in enumerate(thrust_axes(design)):
-        D[3 * k + axis, 2 * k] = 1.0
-        D[3 * k + 2, 2 * k + 1] = 1.0
+        D[6 * k + axis, 2 * k] = 1.0
+        D[6 * k + 2, 2 * k + 1] = 1.0
     return D
 
 

@@ -13,12 +13,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .actuation import Actuators
 from .config import GRAVITY, Design, Hardware
 from .control.loops import LoopBlocks, loop_blocks, loop_table
 from .fem import modal_analysis
 from .geometry import Stage, build_stage
 from .instruments import sensor_types, thrust_axes
-from .magnetics import build_motor, peak_force
 
 MIN_MODES = 20  # flexible modes computed at least (the plant keeps design.control.n_modes of them)
 
@@ -43,10 +43,10 @@ def modal_model(design: Design, stage: Stage | None = None, cache: bool = True):
 
 def acceleration_capability(design: Design, hardware: Hardware, mass: float) -> dict:
     """Peak thrust per array while every array carries its share of the weight (N), and the stage's
-    acceleration capability along x and y (m/s^2): the arrays pushing along an axis, at their peak."""
-    motor = build_motor(design, hardware)
+    acceleration capability along x and y (m/s^2): the arrays pushing along an axis, at their peak.
+    The peak is the force map's, at the worst position over the motor travel (Actuators.peak_thrust)."""
     n_arrays = len(design.arrays)
-    thrust = float(peak_force(motor, hardware.amplifier, vertical=mass * GRAVITY / n_arrays))
+    thrust = Actuators(design, hardware).peak_thrust(hardware.amplifier, mass * GRAVITY / n_arrays)
     axes = thrust_axes(design)
     return {"peak_thrust_per_array_n": thrust,
             "acceleration_x_m_s2": float(np.sum(axes == 0) * thrust / mass),

@@ -1,13 +1,18 @@
-"""Modal state space of the levitated stage from a ModalModel: actuator forces in, sensor readings out.
+"""Modal state space of the levitated stage from a ModalModel: actuator wrenches in, sensor readings out.
 
 Coordinates eta = [r (6 rigid: x, y, z, theta_x, theta_y, theta_z of the centre of mass), q (n flexible,
 mass-normalized)]; state x = [eta, d(eta)/dt, s (one filter state per sensor)]. Equations of motion
 (Craig & Kurdila, Fundamentals of Structural Dynamics, 2006, ch. 10-11):
-    M_rr r'' = Phi_r(P)^T D F + m g_vec,        q'' + 2 zeta Omega q' + Omega^2 q = Phi_f(P)^T D F,
-where Phi(P) are the mode displacements at the array centres P and D maps the force channels (thrust
-and vertical force of every array, instruments.force_names) to force vectors. Gravity only loads the rigid z coordinate (flexible
-modes are M-orthogonal to a rigid translation). Sensors read d_i^T Phi(s_i) eta through a first-order
-bandwidth s_i' = w_s (d_i^T Phi(s_i) eta - s_i); the continuous model is sampled exactly (ZOH).
+    M_rr r'' = Q_r W + m g_vec,        q'' + 2 zeta Omega q' + Omega^2 q = Q_f W,
+    Q = [Phi(P)^T, Theta(P)^T] per array (virtual work of the wrench W = [force; torque] of each array),
+where Phi(P) are the mode displacements at the array centres P (the magnets' mid-thickness) and Theta(P)
+the rotations there (curl of the displacement field over the magnet footprint, exact for rigid modes).
+The wrench channels are instruments.wrench_names; the loop analysis works on the force channels F
+(thrust and vertical force of every array, instruments.force_names) through the linearized actuator
+W = G F (stage_sim.actuation.Actuators.gain: the force map and the commutation law at rest), so
+B = B_wrench G. Gravity only loads the rigid z coordinate (flexible modes are M-orthogonal to a rigid
+translation). Sensors read d_i^T Phi(s_i) eta through a first-order bandwidth
+s_i' = w_s (d_i^T Phi(s_i) eta - s_i); the continuous model is sampled exactly (ZOH).
 """
 from __future__ import annotations
 
@@ -17,9 +22,10 @@ from typing import Protocol
 import numpy as np
 from scipy.linalg import expm
 
+from .actuation import Actuators
 from .config import GRAVITY
-from .instruments import (array_points, force_directions, force_names, motion_names, sensor_directions,
-                          sensor_names, sensor_points, sensor_types)
+from .instruments import (array_points, force_names, motion_names, sensor_directions, sensor_names,
+                          sensor_points, sensor_types, wrench_names)
 
 RIGID_CHANNELS = ("x", "y", "z", "theta_x", "theta_y", "theta_z")
 
@@ -47,13 +53,13 @@ class ModalPlant:
     """Continuous-time modal plant (see module docstring). Matrices act on x = [eta, eta', s]."""
 
     A: np.ndarray
-    B: np.ndarray  # (nx, F) force channels
+    B: np.ndarray  # (nx, F) force channels: B_wrench @ actuator_gain
     g: np.ndarray  # (nx,) constant gravity drift: x' = A x + B F + g
     C_sensors: np.ndarray  # (S, nx) filtered sensor readings (m)
     C_arrays: np.ndarray  # (6A, nx) array-centre displacements (3A) and velocities (3A)
     C_modal: np.ndarray  # (2 n_eta, nx) modal coordinates and rates
     C_raw: np.ndarray  # (S, nx) unfiltered sensor point displacements
-    B_eta: np.ndarray  # (n_eta, F) generalized forces per unit channel force
+    B_eta: np.ndarray  # (n_eta, F) generalized forces per unit channel force (B_eta_wrench @ actuator_gain)
     S_eta: np.ndarray  # (S, n_eta) sensor readings per unit modal coordinate
     rigid_mass: np.ndarray  # (6, 6)
     omegas: np.ndarray  # (n,) flexible natural frequencies (rad/s), with the design's model_update
@@ -64,6 +70,10 @@ class ModalPlant:
     motion_names: tuple = ()  # (6A,) row names of C_arrays
     coordinates: tuple = ()  # (n_eta,) names of eta
     damping_ratios: np.ndarray = None  # (n,) per-mode damping ratios (model_update, else damping_ratio)
+    B_wrench: np.ndarray = None  # (nx, 6A) per unit wrench component (the simulated actuators' input)
+    B_eta_wrench: np.ndarray = None  # (n_eta, 6A) generalized forces per unit wrench component
+    actuator_gain: np.ndarray = None  # (6A, F) G: wrench per unit channel force, linearized at rest
+    wrench_names: tuple = ()  # (6A,) column names of B_wrench
 
     @property
     def n_eta(self):
@@ -94,23 +104,39 @@ def set_flexible_modes(A, ne, omegas, zetas):
     A[ne + idx, ne + idx] = -2 * np.asarray(zetas) * np.asarray(omegas)
 
 
-def build_plant(model, design, hardware, n_modes=None):
-    """ModalPlant with the first n_modes (default design.control.n_modes) flexible modes."""
+def array_rotations(model, design, n_eta) -> np.ndarray:
+    """(A, 3, n_eta) rotation of the magnet block per unit coordinate: the curl of the displacement
+    field, theta = (d w/dy, -d w/dx, (d v/dx - d u/dy) / 2), by central differences across the magnet
+    footprint at the array centre's height (the average over the bonded block; exact for rigid modes)."""
+    P = array_points(design)
+    hx, hy = design.magnets.length / 2, design.magnets.width / 2
+    offsets = np.array([[hx, 0, 0], [-hx, 0, 0], [0, hy, 0], [0, -hy, 0]])
+    phi = model.shape_at((P[:, None, :] + offsets[None]).reshape(-1, 3))[:, :, :n_eta].reshape(len(P), 4, 3, n_eta)
+    dx, dy = (phi[:, 0] - phi[:, 1]) / (2 * hx), (phi[:, 2] - phi[:, 3]) / (2 * hy)  # (A, 3, n_eta)
+    return np.stack([dy[:, 2], -dx[:, 2], (dx[:, 1] - dy[:, 0]) / 2], axis=1)
+
+
+def build_plant(model, design, hardware, n_modes=None, actuator_gain=None):
+    """ModalPlant with the first n_modes (default design.control.n_modes) flexible modes; actuator_gain
+    (6A, F) G, default the design's actuators on the force map (actuation.Actuators(...).gain())."""
     n = n_modes or design.control.n_modes
     n = min(n, model.n_modes)
+    ne = 6 + n
     P = array_points(design)
     n_arr = len(P)
-    Phi_P = model.shape_at(P)[:, :, : 6 + n].reshape(3 * n_arr, 6 + n)  # (3A, n_eta)
-    B_eta = Phi_P.T @ force_directions(design)
+    Phi_P = model.shape_at(P)[:, :, :ne]  # (A, 3, n_eta)
+    Theta_P = array_rotations(model, design, ne)
+    B_eta_w = np.concatenate([Phi_P, Theta_P], axis=1).reshape(6 * n_arr, ne).T  # (n_eta, 6A)
+    G = Actuators(design, hardware).gain() if actuator_gain is None else np.asarray(actuator_gain, float)
+    Phi_P = Phi_P.reshape(3 * n_arr, ne)
     kinds = sensor_types(design, hardware)
     spts, sdirs = sensor_points(design), sensor_directions(design)
-    n_s, n_f = len(spts), B_eta.shape[1]
-    Phi_S = model.shape_at(spts)[:, :, : 6 + n]
+    n_s, n_w = len(spts), B_eta_w.shape[1]
+    Phi_S = model.shape_at(spts)[:, :, :ne]
     S_eta = np.einsum("pi,pij->pj", sdirs, Phi_S)
     Mrr = model.rigid_mass
     omegas, zetas = updated_modes(model.omegas[:n], design)
     zeta = design.control.damping_ratio
-    ne = 6 + n
     # mass-normalized accelerations: eta'' = Minv B F - K eta - C eta'
     Minv = np.eye(ne)
     Minv[:6, :6] = np.linalg.inv(Mrr)
@@ -121,8 +147,8 @@ def build_plant(model, design, hardware, n_modes=None):
     set_flexible_modes(A, ne, omegas, zetas)
     A[2 * ne:, :ne] = bandwidth[:, None] * S_eta
     A[2 * ne:, 2 * ne:] = -np.diag(bandwidth)
-    B = np.zeros((nx, n_f))
-    B[ne:2 * ne] = Minv @ B_eta
+    B_w = np.zeros((nx, n_w))
+    B_w[ne:2 * ne] = Minv @ B_eta_w
     g = np.zeros(nx)
     g[ne + 2] = -GRAVITY  # rigid z of the centre of mass
     C_sensors = np.zeros((n_s, nx))
@@ -134,9 +160,9 @@ def build_plant(model, design, hardware, n_modes=None):
     C_arrays[3 * n_arr:, ne:2 * ne] = Phi_P
     C_modal = np.zeros((2 * ne, nx))
     C_modal[:, :2 * ne] = np.eye(2 * ne)
-    return ModalPlant(A, B, g, C_sensors, C_arrays, C_modal, C_raw, B_eta, S_eta, Mrr, omegas, zeta,
+    return ModalPlant(A, B_w @ G, g, C_sensors, C_arrays, C_modal, C_raw, B_eta_w @ G, S_eta, Mrr, omegas, zeta,
                       float(Mrr[0, 0]), sensor_names(design), force_names(design), motion_names(design),
-                      coordinate_names(n), zetas)
+                      coordinate_names(n), zetas, B_w, B_eta_w, G, wrench_names(design))
 
 
 def zoh(A, B, dt):
@@ -150,15 +176,18 @@ def zoh(A, B, dt):
 
 @dataclass(frozen=True)
 class DiscretePlant:
-    """The sampled plant x_{k+1} = Ad x_k + Bd F_k + gd (forces held over each period)."""
+    """The sampled plant x_{k+1} = Ad x_k + Bd_wrench W_k + gd (wrenches held over each period);
+    Bd = Bd_wrench G, the force channels through the linearized actuator (ZOH is linear in B)."""
 
     Ad: np.ndarray
-    Bd: np.ndarray
+    Bd: np.ndarray  # (nx, F)
     gd: np.ndarray
     dt: float
     plant: ModalPlant
+    Bd_wrench: np.ndarray = None  # (nx, 6A)
 
 
 def discretize(plant, dt):
-    Ad, Bg = zoh(plant.A, np.column_stack([plant.B, plant.g]), dt)
-    return DiscretePlant(Ad, Bg[:, :-1], Bg[:, -1], dt, plant)
+    Ad, Bg = zoh(plant.A, np.column_stack([plant.B_wrench, plant.g]), dt)
+    Bd_wrench = Bg[:, :-1]
+    return DiscretePlant(Ad, Bd_wrench @ plant.actuator_gain, Bg[:, -1], dt, plant, Bd_wrench)

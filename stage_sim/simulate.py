@@ -1,7 +1,7 @@
 """Run a scenario on the closed-loop Diagram and return a log whose signals are read by name.
 
     log = run(design, hardware, Scenario("hold", 0.05), blocks)
-    log["forces"]["array_1.vertical"], log["measurements"]["z1"], log["currents"]["array_2.phase_B.current"]
+    log["forces"]["array_1.force_z"], log["measurements"]["z1"], log["currents"]["array_2.phase_B.current"]
 
 A diverging run stops early and names the channel: every controller period a cheap monitor watches
 the plant state for blow-up (the modal coordinates' norm beyond 1 m, or not finite), and every `CHECK_PERIOD`
@@ -52,7 +52,7 @@ class SimulationLog:
     """A run: time base, and named signal groups (signals[group][name]). Groups: sensor_readings (S,
     filtered, noise-free, m), measurements (S, what the controller read), reference and feedforward
     (n_c, controller reference and efforts), modal_coordinates (eta and rates), array_motion (6A),
-    forces (F, N) and, with the nonlinear actuators, currents (A), voltages (V), saturated (flags)."""
+    forces (the actuators' wrench, 6A: N, N m) and, with the nonlinear actuators, currents (A), voltages (V), saturated (flags)."""
 
     design: str  # design file
     scenario: str
@@ -100,7 +100,7 @@ class SimulationLog:
 
     @property
     def forces(self):
-        """(T, F) force channels applied to the plant by the actuators (N)."""
+        """(T, 6A) the actuators' wrench on the stage (instruments.wrench_names: N, N m)."""
         return self.signals["forces"].data
 
     @property
@@ -138,12 +138,12 @@ def _groups(raw, info):
     else:
         out.pop("noise", None)
     names = info["log_names"]["actuator"]
-    n_f = info["blocks"].n_f
+    n_w = info["blocks"].plant.plant.B_wrench.shape[1]
     if info["linear"]:
-        cut(raw["actuator"], names, [("forces", n_f)])
+        cut(raw["actuator"], names, [("forces", n_w)])
     else:
-        n_p = (len(names) - n_f) // 3
-        cut(raw["actuator"], names, [("forces", n_f), ("currents", n_p), ("voltages", n_p), ("saturated", n_p)])
+        n_p = (len(names) - n_w) // 3
+        cut(raw["actuator"], names, [("forces", n_w), ("currents", n_p), ("voltages", n_p), ("saturated", n_p)])
     return out
 
 
@@ -390,7 +390,10 @@ def servo_metrics(log, settings):
                        "exposure_time_s": lab["exposure_time"],
                        "ma_max": {c: float(np.abs(ma[:, k]).max()) for k, c in enumerate(ch)},
                        "msd_max": {c: float(msd[:, k].max()) for k, c in enumerate(ch)}}
-    out["peak_force_n"] = float(np.abs(log.forces).max())
+    wrench = log.signals["forces"]
+    force_cols = [n for n in wrench.names if ".force_" in n]
+    out["peak_force_n"] = float(np.abs(wrench[force_cols]).max())
+    out["peak_torque_nm"] = float(np.abs(wrench[[n for n in wrench.names if ".torque_" in n]]).max())
     if "currents" in log.signals:
         cur, volt = log.signals["currents"], log.signals["voltages"]
         sat = log.signals["saturated"]
@@ -434,7 +437,7 @@ def save_run(log, metrics, out_dir, tag):
     write_npz(npz, compressed=True, **data)
     forces = log.signals["forces"]
     header = (["t_s"] + [f"ref_{c}" for c in log.channels] + [f"error_{c}" for c in log.channels]
-              + [f"{f}_N" for f in forces.names])
+              + [f"{f}_{'Nm' if '.torque_' in f else 'N'}" for f in forces.names])
     table = np.column_stack([log.t, log.reference, log.tracking_error, forces.data])
     lines = [",".join(header)] + [",".join(f"{v:.9g}" for v in row) for row in table]
     write_text(out / f"{tag}.csv", "\n".join(lines) + "\n")

@@ -27,9 +27,10 @@ from .tuning import tune_all
 def actuator_pipeline(design, hardware):
     """(A, B, C, D) of one force channel's actuator pipeline in its linear regime (amplifier.pipeline_ss):
     hardware.sampling.delay_samples of computation delay (1: the hardware's real-time target; 0: the paper's sampling-only
-    analysis), then the PA12 current loop of the design's motor, the period-average current held;
-    commutation and the fundamental Halbach force map compose to the identity, so forces follow force
-    commands through the same dynamics as the currents."""
+    analysis), then the PA12 current loop of the design's motor, the period-average current held. The
+    commutation and the force map then give the wrench through the linearized actuator gain G
+    (plant.ModalPlant.actuator_gain), so the forces follow the force commands through the same dynamics
+    as the currents."""
     motor = build_motor(design, hardware)
     loop = current_loop(motor.resistance, motor.inductance, hardware.amplifier, hardware.sampling.period)
     delay = hardware.sampling.delay_samples

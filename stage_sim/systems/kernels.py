@@ -1,13 +1,14 @@
-"""Per-step kernels of the two Python blocks of the loop, compiled with numba (JIT, cached on disk).
+"""Per-step kernels of the Python blocks of the loop, compiled with numba (JIT, cached on disk).
 
 numpy's per-call overhead on these few-element arrays costs ~50 us per 100 us controller period;
-the kernels evaluate the very same equations in ~1 us each.
+the kernels evaluate the very same equations in ~1-3 us.
 
-`chain_step`, the fused actuator step (commutation -> PA12 -> Halbach) of ActuatorModel.step: the harmonic force series fitted from
-magnetics.force_per_amp, the fundamental inverse Park of magnetics.commutate, back-EMF Gamma^T v, and
-amplifier.amplifier_step (probe check, exact linear period map, sub-stepped saturation), all from
-coefficients computed by those functions (tests/test_actuator_systems.py checks equality). Positions
-outside the travel return ok = False and the caller uses the numpy path.
+`chain_step`, the fused actuator step (commutation -> PA12 -> Halbach) of systems.actuators.ActuatorModel:
+the force map's tricubic spline (forcemap.evaluate_into), the commutation law of stage_sim.actuation
+(eq. A2 on the map, or A3, the fundamental inverse Park, both by forcemap.min_norm_currents), back-EMF,
+amplifier.amplifier_step (probe check, exact linear period map, sub-stepped saturation) and the wrench
+of eq. A1, all from coefficients computed by those modules (tests/test_actuator_systems.py checks
+equality with the numpy functions).
 """
 from __future__ import annotations
 
@@ -16,44 +17,47 @@ import math
 import numpy as np
 from numba import njit
 
+from ..forcemap import evaluate_into, min_norm_currents
+
 
 @njit(cache=True)
-def chain_step(force, motion, amp, out_force, out_telemetry, out_amp,
-               pos_idx, vert_idx, nk, coef, park, kappa, gap0, half_travel,
+def chain_step(force, motion, amp, out_wrench, out_telemetry, out_amp,
+               table, frames, map_law, park, wavenumber, gap0,
                full, probe, step, decay, kp, ki, resistance, lim_i, lim_v, substeps):
-    """One controller period for the A arrays (A = len(pos_idx)); writes the forces (2A), the telemetry
-    (forces 2A, period-average currents 3A, end-of-period voltages 3A, saturation flags 3A) and the
-    amplifier state (currents 3A, integrals 3A); returns False if any array is outside the travel (then
-    nothing is written). Motion: displacements 3A then velocities 3A."""
-    H = nk.shape[0]
-    na = pos_idx.shape[0]
-    nph, nf = 3 * na, 2 * na
-    v_off, c_off, v_tel, s_tel = 3 * na, nf, nf + nph, nf + 2 * nph
-    gamma = np.empty((na, 2, 3))
+    """One controller period for the A arrays (A = frames.shape[0]); writes the wrench (6A, stage axes),
+    the telemetry (wrench 6A, period-average currents 3A, end-of-period voltages 3A, saturation flags 3A)
+    and the amplifier state (currents 3A, integrals 3A); returns -1, or the index of the first array off
+    the force map (then nothing is written). Motion: displacements 3A then velocities 3A (stage axes)."""
+    na = frames.shape[0]
+    nph = 3 * na
+    c_off, v_tel, s_tel = 6 * na, 6 * na + nph, 6 * na + 2 * nph
+    phi = np.empty((na, 18))
     command = np.empty(nph)
     emf = np.empty(nph)
+    local = np.empty(3)
+    rate = np.empty(3)
+    g1 = np.empty(6)
     for a in range(na):
-        x = motion[pos_idx[a]]
-        if abs(x) > half_travel:
-            return False
-        gap = gap0 + motion[vert_idx[a]]
-        for j in range(6):
-            gamma[a, j // 3, j % 3] = 0.0
-        g1 = np.zeros(6)
-        for h in range(H):
-            e = math.exp(-nk[h] * gap)
-            c, s = e * math.cos(nk[h] * x), e * math.sin(nk[h] * x)
-            for j in range(6):
-                gamma[a, j // 3, j % 3] += c * coef[2 * h, j] + s * coef[2 * h + 1, j]
-            if h == 0:
-                for j in range(6):
-                    g1[j] = c * park[0, j] + s * park[1, j]
-                norm2 = c * c + s * s
+        for i in range(3):
+            local[i] = 0.0
+            rate[i] = 0.0
+            for j in range(3):
+                local[i] += frames[a, j, i] * motion[3 * a + j]
+                rate[i] += frames[a, j, i] * motion[3 * na + 3 * a + j]
+        gap = gap0 + local[2]
+        if not evaluate_into(table, local[0], local[1], gap, phi[a]):
+            return a
         ft, fz = force[2 * a], force[2 * a + 1]
-        vt, vz = motion[pos_idx[a] + v_off], motion[vert_idx[a] + v_off]
+        if map_law:
+            min_norm_currents(phi[a], 0, 2, 6, ft, fz, command[3 * a:3 * a + 3])
+        else:
+            e = math.exp(-wavenumber * gap)
+            c, s = e * math.cos(wavenumber * local[0]), e * math.sin(wavenumber * local[0])
+            for j in range(6):
+                g1[j] = c * park[0, j] + s * park[1, j]
+            min_norm_currents(g1, 0, 3, 1, ft, fz, command[3 * a:3 * a + 3])
         for p in range(3):
-            command[3 * a + p] = (g1[p] * ft + g1[3 + p] * fz) / (kappa * norm2)
-            emf[3 * a + p] = gamma[a, 0, p] * vt + gamma[a, 1, p] * vz
+            emf[3 * a + p] = phi[a, 6 * p] * rate[0] + phi[a, 6 * p + 1] * rate[1] + phi[a, 6 * p + 2] * rate[2]
     # amplifier_step: probe the voltage and current on the sub-step grid of the linear loop
     n = substeps + 1
     linear = True
@@ -98,16 +102,24 @@ def chain_step(force, motion, amp, out_force, out_telemetry, out_amp,
             out_telemetry[v_tel + p] = min(max(kp * (r[p] - i) + ki * xi, -lim_v), lim_v)
             average[p] = (total - 0.5 * i) / substeps
             out_telemetry[s_tel + p] = 1.0 if sat else 0.0
+    wrench = np.empty(6)  # array frame
     for a in range(na):
-        for f in range(2):
-            acc = 0.0
+        for c in range(6):
+            wrench[c] = 0.0
             for p in range(3):
-                acc += gamma[a, f, p] * average[3 * a + p]
-            out_force[2 * a + f] = acc
-            out_telemetry[2 * a + f] = acc
+                wrench[c] += phi[a, 6 * p + c] * average[3 * a + p]
+        for i in range(3):
+            f = t = 0.0
+            for j in range(3):
+                f += frames[a, i, j] * wrench[j]
+                t += frames[a, i, j] * wrench[3 + j]
+            out_wrench[6 * a + i] = f
+            out_wrench[6 * a + 3 + i] = t
+    for n in range(6 * na):
+        out_telemetry[n] = out_wrench[n]
     for p in range(nph):
         out_telemetry[c_off + p] = average[p]
-    return True
+    return -1
 
 
 @njit(cache=True)

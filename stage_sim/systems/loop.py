@@ -72,14 +72,15 @@ def plant_output_groups(blocks) -> dict[str, tuple[str, ...]]:
 
 def modal_plant(blocks, parent, nest=True) -> Group:
     """Group "modal_plant": the sampled plant (AffineSystem "modal_dynamics", plant.ModalPlant), input
-    `forces` (F); outputs `sensor_readings` (S, filtered, m), `array_motion` (6A), `modal_coordinates`
+    `wrench` (6A, instruments.wrench_names); outputs `sensor_readings` (S, filtered, m), `array_motion` (6A), `modal_coordinates`
     (2 n_eta) and `outputs` (all three stacked, for one logger)."""
     p = blocks.plant
     C = np.vstack([p.plant.C_sensors, p.plant.C_arrays, p.plant.C_modal])
     g = Group(parent, "modal_plant", nest)
-    sys = g.add(AffineSystem(p.Ad, p.Bd, p.gd, C, np.zeros((C.shape[0], p.Bd.shape[1])), np.zeros(C.shape[0]), p.dt),
+    B = p.Bd_wrench
+    sys = g.add(AffineSystem(p.Ad, B, p.gd, C, np.zeros((C.shape[0], B.shape[1])), np.zeros(C.shape[0]), p.dt),
                 "modal_dynamics")
-    g.inputs["forces"] = sys.get_input_port(0)
+    g.inputs["wrench"] = sys.get_input_port(0)
     groups = plant_output_groups(blocks)
     _split(g, sys.get_output_port(0), [len(v) for v in groups.values()], list(groups))
     g.outputs["outputs"] = sys.get_output_port(0)
@@ -192,8 +193,11 @@ def matrix_gain(matrix, name):
 
 def linear_actuators(blocks, parent, nest=True) -> Group:
     """Group "actuators" of the all-linear option: every force channel's pipeline (computation delay +
-    current loop) as one LinearSystem "actuator_pipeline"; input `force_command`, output `forces`."""
+    current loop) followed by the linearized actuator gain G (wrench per channel force) as one
+    LinearSystem "actuator_pipeline"; input `force_command` (F), output `wrench` (6A)."""
+    A, B, C, D = blocks.actuator_bank()
+    G = blocks.plant.plant.actuator_gain
     g = Group(parent, "actuators", nest)
-    sys = g.add(LinearSystem(*blocks.actuator_bank(), blocks.dt), "actuator_pipeline")
-    g.inputs["force_command"], g.outputs["forces"] = sys.get_input_port(0), sys.get_output_port(0)
+    sys = g.add(LinearSystem(A, B, G @ C, G @ D, blocks.dt), "actuator_pipeline")
+    g.inputs["force_command"], g.outputs["wrench"] = sys.get_input_port(0), sys.get_output_port(0)
     return g.finish()

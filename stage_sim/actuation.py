@@ -1,0 +1,160 @@
+"""The corner actuators on the force map: wrench per phase current in the stage frame, the two
+commutation laws, the actuator gain of the loop analysis and the peak thrust of Table 2. SI units.
+
+Array frame of array a (stage_sim.forcemap): u along its thrust axis, v = z x u across it, z up. The
+map gives Phi_a(u, v, g) (3 phases x [Fu, Fv, Fz, Tu, Tv, Tz]): force (N/A) and torque about the magnet
+block's centre (N m/A) per ampere, at the array's displacement (u, v) from its winding centre and gap g
+(magnet surface to winding top). With R_a (3 x 3, columns u, v, z in stage axes) the wrench on the stage
+at the array centre (instruments.array_points) is
+
+    W_a = [R_a F_a; R_a T_a],   [F_a; T_a] = Phi_a(u, v, g)^T i_a                                (A1)
+
+The commutation turns the commanded thrust and vertical force f_a = [f_t, f_z] into phase currents:
+
+    map:          i_a = A^T (A A^T)^-1 f_a,  A = the Fu, Fz rows of Phi_a(u, v, g)                 (A2)
+    fundamental:  i_a = G1^T (G1 G1^T)^-1 f_a, G1 the infinite array's fundamental at (u, g)
+                  (magnetics.commutate: the inverse Park transform)                                (A3)
+
+both at the measured position and gap, both minimum-norm (no zero-sequence current). Back-EMF by
+reciprocity: e_p = [Fu, Fv, Fz]_p . (du, dv, dz)/dt; the array's rotation rate times the per-amp torque
+is neglected. Points off the map are never extrapolated: `OutsideForceMap` names the array and
+coordinate.
+"""
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+
+from .errors import SimulationError
+from .forcemap import build_force_map, force_map_spec
+from .instruments import array_names, thrust_axes
+from .magnetics import build_motor, commutate, peak_current
+
+MAP_MARGIN = 0.5e-3  # m: the map reaches this far beyond the transverse travel of the winding's legs
+
+
+class OutsideForceMap(SimulationError):
+    """An array left the force map (its position, transverse offset or gap is off the grid)."""
+
+
+def array_frames(design) -> np.ndarray:
+    """(A, 3, 3) R_a: columns = the array frame's u (thrust axis), v = z x u and z in stage axes."""
+    frames = np.zeros((len(design.arrays), 3, 3))
+    for a, axis in enumerate(thrust_axes(design)):
+        u = np.eye(3)[axis]
+        frames[a] = np.column_stack([u, np.cross([0.0, 0.0, 1.0], u), [0.0, 0.0, 1.0]])
+    return frames
+
+
+def map_spec(design, hardware, motor=None):
+    """The ForceMapSpec of the design's corner actuator: u over +-15 mm (the +-9.5 mm travel and
+    beyond), v over the legs' transverse travel (active length - array width) / 2 + MAP_MARGIN (at
+    least +-5 mm), gaps 0.3-5 mm."""
+    motor = build_motor(design, hardware) if motor is None else motor
+    across = (hardware.coils.active_length - design.magnets.width) / 2 + MAP_MARGIN
+    v_range = max(5e-3, math.ceil(across / 1e-3) * 1e-3)
+    return force_map_spec(motor, design, hardware, v_range=v_range, v_count=2 * round(v_range / 1.25e-3) + 1)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_map(spec):
+    return build_force_map(spec)
+
+
+def corner_force_map(design, hardware, motor=None):
+    """The design's force map (forcemap.build_force_map: disk-cached per geometry, and kept in memory)."""
+    return _cached_map(map_spec(design, hardware, motor))
+
+
+class Actuators:
+    """The A corner actuators of a design on its hardware, on the force map, with the hardware's law."""
+
+    def __init__(self, design, hardware, law=None):
+        self.motor = build_motor(design, hardware)
+        self.force_map = corner_force_map(design, hardware, self.motor)
+        self.law = hardware.commutation.law if law is None else law
+        self.frames = array_frames(design)
+        self.names = array_names(design)
+        self.n_arrays = len(self.frames)
+        self.period = hardware.sampling.period
+
+    def array_coordinates(self, motion):
+        """(u, v, gap (A,) each, rates (A, 3) = du, dv, dz/dt) from array_motion (6A: displacements of
+        every array centre in stage axes, then their velocities)."""
+        motion = np.asarray(motion, float)
+        n = 3 * self.n_arrays
+        d, rate = motion[:n].reshape(-1, 3), motion[n:].reshape(-1, 3)
+        local = np.einsum("aji,aj->ai", self.frames, d)  # R_a^T d_a
+        return local[:, 0], local[:, 1], self.motor.nominal_gap + local[:, 2], np.einsum("aji,aj->ai", self.frames, rate)
+
+    def per_amp(self, u, v, gap):
+        """Phi (A, 3, 6) at the arrays' coordinates (eq. A1); OutsideForceMap if any is off the map."""
+        values, ok = self.force_map.evaluate(u, v, gap)
+        if not ok.all():
+            a = int(np.flatnonzero(~ok)[0])
+            raise OutsideForceMap(self.outside_message(a, u[a], v[a], gap[a]))
+        return values
+
+    def outside_message(self, a, u, v, gap):
+        """One line naming the array, its coordinates and the map's extent (mm)."""
+        lo, step, count = self.force_map.table.lower, self.force_map.table.step, self.force_map.table.count
+        hi = lo + step * (count - 1)
+        return (f"{self.names[a]} left the force map at u = {u * 1e3:.3f}, v = {v * 1e3:.3f}, gap = {gap * 1e3:.3f} mm "
+                f"(map: u {lo[0] * 1e3:.2f}..{hi[0] * 1e3:.2f}, v {lo[1] * 1e3:.2f}..{hi[1] * 1e3:.2f}, gap "
+                f"{lo[2] * 1e3:.2f}..{hi[2] * 1e3:.2f} mm): no forces are extrapolated")
+
+    def commutate(self, forces, u, v, gap, per_amp=None):
+        """Phase currents (A, 3) for the commanded [thrust, vertical] forces (2A,) (eq. A2 or A3)."""
+        f = np.asarray(forces, float).reshape(-1, 2)
+        if self.law == "fundamental":
+            return commutate(self.motor, f, u, gap)
+        rows = (self.per_amp(u, v, gap) if per_amp is None else per_amp)[:, :, [0, 2]]  # (A, phase, [Fu, Fz])
+        a = np.swapaxes(rows, 1, 2)  # (A, 2, 3)
+        return (rows @ np.linalg.solve(a @ rows, f[:, :, None]))[..., 0]
+
+    def wrench(self, per_amp, currents):
+        """Wrench (6A,) on the stage in stage axes, [force (3), torque (3)] per array (eq. A1)."""
+        local = np.einsum("apc,ap->ac", per_amp, np.asarray(currents, float).reshape(-1, 3))
+        return np.concatenate([np.einsum("aij,aj->ai", self.frames, local[:, :3]),
+                               np.einsum("aij,aj->ai", self.frames, local[:, 3:])], axis=1).ravel()
+
+    @staticmethod
+    def emf(per_amp, rates):
+        """Back-EMF per phase (3A,) = [Fu, Fv, Fz]_p . rates (reciprocity)."""
+        return np.einsum("apc,ac->ap", per_amp[:, :, :3], rates).ravel()
+
+    def gain(self, motion=None):
+        """(6A, 2A) wrench per unit commanded force at the arrays' pose in `motion` (default: at rest at
+        the set point): the linearized actuator the loop analysis uses (both laws are linear in f)."""
+        u, v, gap, _ = self.array_coordinates(np.zeros(6 * self.n_arrays) if motion is None else motion)
+        phi = self.per_amp(u, v, gap)
+        G = np.zeros((6 * self.n_arrays, 2 * self.n_arrays))
+        for j in range(2 * self.n_arrays):
+            G[:, j] = self.wrench(phi, self.commutate(np.eye(2 * self.n_arrays)[j], u, v, gap, phi))
+        return G
+
+    def peak_thrust(self, amplifier, vertical, samples=97):
+        """Largest thrust (N) one array delivers in either direction at every thrust-axis position over
+        the travel (v = 0, nominal gap) while delivering `vertical` (N), every phase current within
+        magnetics.peak_current, the currents the map's minimum-norm inverse (A2) of [f_t, vertical]."""
+        half = self.motor.travel / 2
+        u = np.linspace(-half, half, samples)
+        zero, gap = np.zeros(samples), np.full(samples, self.motor.nominal_gap)
+        values, ok = self.force_map.evaluate(u, zero, gap)
+        if not ok.all():
+            raise OutsideForceMap(f"the motor travel +-{half * 1e3:.2f} mm is not inside the force map")
+        rows = values[:, :, [0, 2]]
+        per_newton = rows @ np.linalg.inv(np.swapaxes(rows, 1, 2) @ rows)  # (n, phase, [f_t, f_z]) A/N
+        limit = peak_current(self.motor, amplifier)
+        a, b = per_newton[..., 0], per_newton[..., 1] * vertical
+        with np.errstate(divide="ignore"):  # |a f + b| <= limit for both signs of f
+            bound = np.where(np.abs(a) > 1e-12, (limit - np.abs(b)) / np.abs(a), np.inf)
+        return float(max(bound.min(), 0.0))
+
+    def kernel_args(self):
+        """Constants of systems.kernels.chain_step for these actuators (force table, frames, law)."""
+        m = self.motor
+        return (self.force_map.table, np.ascontiguousarray(self.frames), self.law == "map", m.park,
+                m.wavenumber, m.nominal_gap)
