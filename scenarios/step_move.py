@@ -37,7 +37,7 @@ def simulate(args):
         log = run(design, hardware, scenario_from_settings(settings, ev.blocks, structure=args.structure), ev.blocks)
         # 4. the log, read by name
         z_error = log.reference[:, log.channels.index("z")] - log["modal_coordinates"]["z"]
-        hover = log["forces"]["array_1.vertical"]
+        hover = log["forces"]["array_1.force_z"]
         print(f"  peak true z error {abs(z_error).max() * 1e6:.3f} um; array_1 carries {hover[0]:.2f} N at rest, "
               f"peak phase current {abs(log['currents'].data).max():.2f} A")
         metrics = servo_metrics(log, settings)

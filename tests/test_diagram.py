@@ -114,7 +114,7 @@ def test_disturbance_force_enters_the_plant(proposed_design, hardware, proposed_
 
     sc = Scenario("push", 0.4, actuators="linear", noise=False, disturbance=push)
     log = run(proposed_design, hardware, sc, proposed_blocks)
-    vertical = log["forces"][[n for n in proposed_blocks.force_names if n.endswith(".vertical")]].sum(axis=1)
+    vertical = log["forces"][[n for n in log["forces"].names if n.endswith(".force_z")]].sum(axis=1)
     assert vertical[-1] == pytest.approx(vertical[0] - 1.0, abs=2e-3)
     z = log["modal_coordinates"]["z"]
     assert np.abs(z).max() > 1e-8 and abs(z[-1]) < 0.02 * np.abs(z).max()

@@ -8,12 +8,15 @@ import pytest
 
 from conftest import ROOT
 
+# Noise and quantization off: with the inductive sensors' 0.2 um resolution the z error limit-cycles by
+# +-0.1 um, and whether it stays inside a band of 5 x the tail's residual is then a matter of the noise
+# realization, not of the loop (the full scenarios keep both on).
 SHORT_STEP = """
 name = "short_step"
 duration = 0.06
 actuators = "nonlinear"
-noise = true
-quantization = true
+noise = false
+quantization = false
 seed = 3
 settling_factor = 5.0
 
@@ -51,7 +54,7 @@ def test_step_script_runs_and_saves(tmp_path):
     assert move["channel"] == "z" and 0.0 <= move["settling_time_s"] < 0.03 and z["peak_error"] < 5e-6
     assert move["band"] == pytest.approx(5 * move["noise_floor"]) and 0 < move["noise_floor"] < 1e-6
     assert metrics["saturation_events"] == [] and metrics["sensor_out_of_range"] == []
-    assert "array_1.vertical_N" in (out / "short_step_proposed.csv").read_text().splitlines()[0]
+    assert "array_1.force_z_N" in (out / "short_step_proposed.csv").read_text().splitlines()[0]
     from stage_sim.simulate import load_log
 
     design, t, q = load_log(out / "short_step_proposed.npz")
