@@ -63,6 +63,15 @@ def _cached_map(spec):
     return build_force_map(spec)
 
 
+def capability_spec(design, hardware, motor=None):
+    """A light ForceMapSpec for peak-thrust figures only (Actuators.peak_thrust: v = 0 at the nominal gap):
+    u over the travel +- 1 mm, v +-1.5 mm, the nominal gap +-0.5 mm (sweeps over winding geometries)."""
+    motor = build_motor(design, hardware) if motor is None else motor
+    g0 = hardware.stator.nominal_gap
+    return force_map_spec(motor, design, hardware, u_range=motor.travel / 2 + 1e-3, v_range=1.5e-3, v_count=5,
+                          gaps=(max(g0 - 0.5e-3, 0.1e-3), g0 + 0.5e-3))
+
+
 def corner_force_map(design, hardware, motor=None):
     """The design's force map (forcemap.build_force_map: disk-cached per geometry, and kept in memory)."""
     return _cached_map(map_spec(design, hardware, motor))
@@ -71,9 +80,10 @@ def corner_force_map(design, hardware, motor=None):
 class Actuators:
     """The A corner actuators of a design on its hardware, on the force map, with the hardware's law."""
 
-    def __init__(self, design, hardware, law=None):
+    def __init__(self, design, hardware, law=None, spec=None):
+        """spec: the force map's grid (default map_spec: the whole travel, transverse range and gaps)."""
         self.motor = build_motor(design, hardware)
-        self.force_map = corner_force_map(design, hardware, self.motor)
+        self.force_map = corner_force_map(design, hardware, self.motor) if spec is None else _cached_map(spec)
         self.law = hardware.commutation.law if law is None else law
         self.frames = array_frames(design)
         self.names = array_names(design)

@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
 
 import numpy as np
 
+from .config import COMMUTATION_LAWS
 from .errors import ModelError, exit_status
 from .paths import model_path
 
@@ -112,7 +114,7 @@ def cmd_loops(args):
     from .pipeline import evaluate
     from .present import loops_text
 
-    hardware = load_hardware(args.hardware)
+    hardware = _load_hardware(args)
     designs = [load_design(path) for path in args.design]  # every file validated before any work
     for option, path, suffixes in (("--export", args.export, (".npz",)), ("--plot", args.plot, (".png",))):
         if path:
@@ -203,7 +205,7 @@ def cmd_simulate(args):
     from .simulate import run_scenario
 
     settings = load_scenario(args.scenario)
-    hardware = load_hardware(args.hardware)
+    hardware = _load_hardware(args)
     designs = [load_design(p) for p in args.design]  # every file validated before any work
     names = [d.name for d in designs]
     if len(set(names)) != len(names):
@@ -406,6 +408,23 @@ def _hardware_option(p):
     p.add_argument("--hardware", default=HARDWARE, help="hardware file (default: the shipped models/hardware.toml)")
 
 
+def _commutation_option(p):
+    p.add_argument("--commutation", choices=COMMUTATION_LAWS, help="override the hardware file's [commutation] "
+                   "law: map = minimum-norm inverse of the magpylib force map at the measured position and gap; "
+                   "fundamental = inverse Park of the infinite array's fundamental (both simulated on the map)")
+
+
+def _load_hardware(args):
+    """The hardware file, with the --commutation override if given."""
+    from .config import load_hardware
+
+    hardware = load_hardware(args.hardware)
+    law = getattr(args, "commutation", None)
+    if law:
+        hardware = dataclasses.replace(hardware, commutation=dataclasses.replace(hardware.commutation, law=law))
+    return hardware
+
+
 def _json_option(p):
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
@@ -441,6 +460,7 @@ def build_parser():
                                     "and check the MIMO closed loop by its eigenvalues.")
     lp.add_argument("design", nargs="+", help="one or more stage design files")
     _hardware_option(lp)
+    _commutation_option(lp)
     lp.add_argument("--plot", metavar="PNG", help="Bode plots of the loop gains (paper Fig. 5 style)")
     lp.add_argument("--channels", nargs="+", default=["y", "z"], metavar="CH",
                     help="channels to plot (default: y z; x y z theta_x theta_y theta_z q1)")
@@ -496,6 +516,7 @@ def build_parser():
     sm.add_argument("--design", nargs="+", default=[BASELINE, PROPOSED],
                     help="design files (default: baseline and proposed)")
     _hardware_option(sm)
+    _commutation_option(sm)
     sm.add_argument("--out", default="out", help="output directory (default out)")
     _playback_options(sm)
     sm.add_argument("--structure", choices=["blocks", "fused"], default="blocks",

@@ -41,12 +41,14 @@ def modal_model(design: Design, stage: Stage | None = None, cache: bool = True):
     return modal_analysis(stage, max(design.control.n_modes, MIN_MODES), cache=cache)
 
 
-def acceleration_capability(design: Design, hardware: Hardware, mass: float) -> dict:
+def acceleration_capability(design: Design, hardware: Hardware, mass: float, actuators: Actuators | None = None) -> dict:
     """Peak thrust per array while every array carries its share of the weight (N), and the stage's
     acceleration capability along x and y (m/s^2): the arrays pushing along an axis, at their peak.
-    The peak is the force map's, at the worst position over the motor travel (Actuators.peak_thrust)."""
+    The peak is the force map's, at the worst position over the motor travel (Actuators.peak_thrust;
+    `actuators` default: the design's on its hardware)."""
     n_arrays = len(design.arrays)
-    thrust = Actuators(design, hardware).peak_thrust(hardware.amplifier, mass * GRAVITY / n_arrays)
+    actuators = Actuators(design, hardware) if actuators is None else actuators
+    thrust = actuators.peak_thrust(hardware.amplifier, mass * GRAVITY / n_arrays)
     axes = thrust_axes(design)
     return {"peak_thrust_per_array_n": thrust,
             "acceleration_x_m_s2": float(np.sum(axes == 0) * thrust / mass),

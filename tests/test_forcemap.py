@@ -19,6 +19,7 @@ import pytest
 
 from stage_sim import forcemap as fm
 from stage_sim import magnetics as mg
+from stage_sim.actuation import map_spec
 from stage_sim.config import load_hardware
 from stage_sim.paths import cache_dir, set_cache_dir
 
@@ -40,7 +41,7 @@ def built(proposed_design, hardware, motor, tmp_path_factory):
     """(map, build seconds) of the proposed design, built in a fresh cache directory."""
     set_cache_dir(tmp_path_factory.mktemp("cache"))
     try:
-        spec = fm.force_map_spec(motor, proposed_design, hardware)
+        spec = map_spec(proposed_design, hardware, motor)  # the production grid (stage_sim.actuation)
         start = time.perf_counter()
         force_map = fm.build_force_map(spec)
         yield force_map, time.perf_counter() - start
@@ -135,6 +136,38 @@ def test_map_vs_magpylib(force_map, proposed_design, hardware, motor):
     assert ok.all()
     err = np.abs(values - reference_path(proposed_design, hardware, motor, points)) / peaks(force_map)
     assert err.max() < 0.01, dict(zip(fm.COMPONENTS, err.max(axis=(0, 1))))
+
+
+def delivered_by_magpylib(force_map, design, hardware, motor, gap, samples=9):
+    """{law: (n, 2 commands, [Fu, Fz])} the force the magpylib reference delivers with each commutation
+    law's currents for unit thrust and unit vertical commands at u over the +-travel/2, v = 0."""
+    u = np.linspace(-motor.travel / 2, motor.travel / 2, samples)
+    zero, g = np.zeros(samples), np.full(samples, gap)
+    reference = reference_path(design, hardware, motor, np.column_stack((u, zero, g)))[:, :, [0, 2]]
+    out = {}
+    for law in ("map", "fundamental"):
+        runs = []
+        for command in np.eye(2):
+            if law == "map":
+                currents = force_map.commutate(np.full(samples, command[0]), np.full(samples, command[1]), u, zero, g)[0]
+            else:
+                currents = mg.commutate(motor, np.tile(command, (samples, 1)), u, g)
+            runs.append(np.einsum("npc,np->nc", reference, currents))
+        out[law] = np.stack(runs, axis=1)
+    return out
+
+
+@pytest.mark.parametrize("gap", [0.5e-3, 1e-3, 3e-3])
+def test_commutation_laws_against_magpylib(force_map, proposed_design, hardware, motor, gap):
+    """Each law's phase currents, driven through the independent magpylib set-up (not the map) over the
+    +-9.5 mm travel: the map law delivers the commanded thrust and vertical force within 1 % (gain) with
+    cross-talk below 1 % (what is left is the map's own error, <= 0.05 % measured above); the fundamental
+    inverse Park is off by more than 1 % somewhere (end effects of the 11-bar array: README figures,
+    measured 2.3-12 %)."""
+    delivered = delivered_by_magpylib(force_map, proposed_design, hardware, motor, gap)
+    exact, park = delivered["map"], delivered["fundamental"]
+    np.testing.assert_allclose(exact, np.broadcast_to(np.eye(2), exact.shape), atol=0.01)
+    assert np.abs(park - np.eye(2)).max() > 0.01
 
 
 def test_cache_hit(built, monkeypatch):

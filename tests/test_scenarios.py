@@ -100,7 +100,8 @@ def test_capacitive_sensor_kind_end_to_end(tmp_path, capsys):
         else:
             assert a["bandwidth_hz"] > 1.02 * b["bandwidth_hz"], a["channel"]
     settings = tmp_path / "short.toml"
-    settings.write_text(SHORT_STEP)
+    settings.write_text(SHORT_STEP.replace("noise = false", "noise = true").replace("quantization = false",
+                                                                                   "quantization = true"))
     assert main(["simulate", str(settings), "--design", str(design), "--out", str(tmp_path), "--json"]) == 0
     metrics = json.loads(capsys.readouterr().out)["capacitive"]
     assert metrics["channels"]["z"]["peak_error"] < 5e-6 and metrics["sensor_out_of_range"] == []

@@ -7,7 +7,10 @@ copper fill of models/hardware.toml (100 turns at 15 mm), so the turns scale as 
 exp(-k s)) while R grows as N. At DC the phase current is min(10 A, 34 V / R). Reported per thickness:
 R, L, peak thrust per array (alone, and while carrying a quarter of the stage weight), force per sqrt(W)
 (F / sqrt(P), P = (3/2) R I^2 per array), and the acceleration capability a_x = 2 F_peak / m (arrays 1
-and 3 push along x) while hovering, for both model designs. Writes out/coil_sweep.png.
+and 3 push along x) while hovering, for both model designs. The peak thrusts are the magpylib force
+map's (stage_sim.actuation.Actuators.peak_thrust: worst position over the travel, every phase current
+within the limit; one light map per thickness, cached); R, L, the force constant and the power are the
+fundamental model's (stage_sim.magnetics). Writes out/coil_sweep.png.
 """
 from __future__ import annotations
 
@@ -20,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from stage_sim import magnetics as mg
+from stage_sim.actuation import Actuators, capability_spec
 from stage_sim.config import GRAVITY, load_design, load_hardware
 from stage_sim.paths import MODELS_DIR
 from stage_sim.pipeline import acceleration_capability
@@ -38,8 +42,10 @@ def sweep(hardware, designs, thicknesses):
     rows = []
     for h in thicknesses:
         coils = dataclasses.replace(base, winding_thickness=float(h), turns=base.turns * h / base.winding_thickness)
-        motor = mg.build_motor(designs[0][1], hardware, coils)
-        peak = float(mg.peak_force(motor, amp))
+        hw = dataclasses.replace(hardware, coils=coils)
+        motor = mg.build_motor(designs[0][1], hw)
+        actuators = Actuators(designs[0][1], hw, spec=capability_spec(designs[0][1], hw, motor))
+        peak = actuators.peak_thrust(amp, 0.0)
         row = {"thickness_m": float(h), "turns": float(coils.turns), "resistance_ohm": motor.resistance,
                "inductance_h": motor.inductance, "peak_current_a": mg.peak_current(motor, amp),
                "limited_by": "current" if amp.current_limit * motor.resistance <= amp.voltage_limit else "voltage",
@@ -50,11 +56,13 @@ def sweep(hardware, designs, thicknesses):
         for name, design, mass in designs:
             n_arrays = len(design.arrays)
             hover = mass * GRAVITY / n_arrays
-            cap = acceleration_capability(design, dataclasses.replace(hardware, coils=coils), mass)
+            light = Actuators(design, hw, spec=capability_spec(design, hw))  # the same map when the magnets agree
+            cap = acceleration_capability(design, hw, mass, light)
             row["designs"][name] = {"mass_kg": mass, "peak_thrust_hovering_n": cap["peak_thrust_per_array_n"],
                                     "acceleration_m_s2": cap["acceleration_x_m_s2"],
                                     "hover_power_w": n_arrays * float(mg.steady_power(motor, [0.0, hover])[1])}
         rows.append(row)
+        print(f"  {h * 1e3:.0f} mm: peak thrust {peak:.1f} N", file=sys.stderr, flush=True)
     return rows
 
 
