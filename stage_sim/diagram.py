@@ -53,6 +53,7 @@ class Scenario:
     initial_offset: tuple = field(default=())  # optional initial plant state offset (tests)
     structure: str = "blocks"  # "blocks" (the paper's Fig. 3, named systems) or "fused" (fast path)
     disturbance: object = None  # t (s) -> (F,) force-channel disturbance (N)
+    log_every: int = 1  # log every this many controller periods (decimated logging; 1 = every period)
 
 
 def feedforward_advance(blocks):
@@ -110,6 +111,8 @@ def _check(design, hardware, scenario):
         raise ModelError("<scenario>", "actuators", scenario.actuators, f"one of {ACTUATOR_MODES}")
     if scenario.structure not in STRUCTURES:
         raise ModelError("<scenario>", "structure", scenario.structure, f"one of {STRUCTURES}")
+    if not (isinstance(scenario.log_every, int) and 1 <= scenario.log_every <= 10000):
+        raise ModelError("<scenario>", "log_every", scenario.log_every, "an integer number of periods, 1 to 10000")
     if scenario.actuators == "nonlinear" and hardware.sampling.delay_samples != 1:
         raise ModelError(hardware.path, "sampling.delay_samples", hardware.sampling.delay_samples,
                          "the nonlinear actuator chain holds one sample of computation delay: use 1, or "
@@ -119,93 +122,116 @@ def _check(design, hardware, scenario):
 def build_closed_loop(design, hardware, scenario: Scenario, blocks):
     """(diagram, logs, info): the closed loop of tuned `blocks` (control.loops.LoopBlocks) for a scenario.
 
-    logs maps names to VectorLogSinks, logged every controller period: `plant` (the modal plant's
-    stacked outputs, systems.loop.plant_output_groups), `controller_input` ([measurements S, reference
-    n_c, feedforward n_c]; the fused path also logs the unit noise S after the measurements, and its
-    linear option the noise-free readings, the noise being added in the controller) and `actuator`
-    (nonlinear: the wrench 6A, phase currents, voltages, saturation flags; linear: the wrench 6A). info carries the blocks, the profile, the systems whose contexts a caller
-    sets (initial states) and the names of every logged column (`log_names`).
+    logs maps logger names to VectorLogSinks, logged every `scenario.log_every` controller periods;
+    info["log_layout"] names, per logger, its signal groups and their column names in order (groups:
+    sensor_readings, array_motion, modal_coordinates, measurements, reference, feedforward, forces (the
+    actuators' wrench) and, with nonlinear actuators, currents, voltages, saturated). info also carries the
+    blocks, the profile and the systems whose contexts a caller sets (initial states).
+    Structures: "blocks" (Fig. 3, named systems; loggers plant, controller_input, actuator); "fused" with
+    nonlinear actuators (C++ plant and controller, one Python block: sensors + actuators; loggers plant,
+    loop); "fused" linear (the whole loop as one C++ AffineSystem, control.loops closed_loop_system; one
+    logger).
     """
     _check(design, hardware, scenario)
     profile = scenario.profile or hold_profile(blocks, scenario.duration)
-    n_c, dt, n_s, n_f = blocks.n_c, blocks.dt, blocks.n_s, blocks.n_f
+    n_c, n_s = blocks.n_c, blocks.n_s
     linear, fused = scenario.actuators == "linear", scenario.structure == "fused"
     sensors = sensor_model(design, hardware)
-    b = DiagramBuilder()
-
-    plant = blocks_lib.modal_plant(blocks, b, nest=not fused)
+    readout = sensors if linear or scenario.quantization else sensors.ideal()
     T = profile.position.shape[0]
     w = np.random.default_rng(scenario.seed).standard_normal((T, n_s)) if scenario.noise else np.zeros((T, n_s))
+    b = DiagramBuilder()
     sp = blocks_lib.setpoints(profile.times, w, measured_reference(blocks, profile), feedforward(blocks, profile),
                               b, nest=not fused)
-    noise_in_controller = fused and linear  # the fast linear path adds the noise in the controller's matrices
-    if noise_in_controller:
-        measurements = plant.GetOutputPort("sensor_readings")
+    groups = blocks_lib.plant_output_groups(blocks)
+    plant_layout = list(groups.items())
+    inputs_layout = [("measurements", sensors.names), ("reference", tuple(f"reference.{c}" for c in blocks.channels)),
+                     ("feedforward", tuple(f"feedforward.{c}" for c in blocks.channels))]
+    act_names = _telemetry_names(design, linear)
+    n_w = blocks.plant.plant.B_wrench.shape[1]
+    act_layout = [("forces", act_names[:n_w])]
+    if not linear:
+        n_p = (len(act_names) - n_w) // 3
+        act_layout += [(g, act_names[n_w + i * n_p:n_w + (i + 1) * n_p]) for i, g in enumerate(("currents", "voltages", "saturated"))]
+    period = scenario.log_every * blocks.dt
+    info = {"blocks": blocks, "profile": profile, "sensors": sensors, "linear": linear, "log_every": scenario.log_every,
+            "motion_holds": [], "controllers": [], "actuators": {}}
+
+    if fused and linear:
+        loop = blocks_lib.closed_loop(blocks, sensors.noise_rms, b, disturbance=scenario.disturbance is not None)
+        b.Connect(sp.GetOutputPort("all"), loop.GetInputPort("setpoints"))
+        if scenario.disturbance is not None:
+            b.Connect(_disturbance_source(b, design, scenario.disturbance, profile, blocks.n_f),
+                      loop.GetInputPort("disturbance"))
+        logs = {"loop": LogVectorOutput(loop.GetOutputPort("outputs"), b, period)}
+        info.update(plant=loop.GetSubsystemByName("dynamics"), closed_loop=True,
+                    log_layout={"loop": plant_layout + inputs_layout + act_layout})
     else:
-        if linear:
-            readout = blocks_lib.linear_sensors(sensors, b)
+        plant = blocks_lib.modal_plant(blocks, b, nest=not fused)
+        if fused:
+            wrench, command, logs = _fused_nonlinear(b, design, hardware, blocks, plant, sp, readout, w, info)
+            info["log_layout"] = {"plant": plant_layout, "loop": inputs_layout + act_layout}
         else:
-            readout = b.AddSystem(blocks_lib.SensorReadout(sensors if scenario.quantization else sensors.ideal()))
-            readout.set_name("sensors")
-        b.Connect(plant.GetOutputPort("sensor_readings"), readout.GetInputPort("sensor_readings"))
-        b.Connect(sp.GetOutputPort("noise") if not fused else _noise_part(b, sp, n_s), readout.GetInputPort("noise"))
-        measurements = readout.GetOutputPort("measurements")
-
-    if fused:
-        ctrl = blocks_lib.fused_controller(blocks, sensors.noise_rms if noise_in_controller else np.zeros(n_s), b)
-        b.Connect(measurements, ctrl.GetInputPort("measurements"))
-        b.Connect(sp.GetOutputPort("all"), ctrl.GetInputPort("setpoints"))
-        command, controller_input = ctrl.GetOutputPort("force_command"), ctrl.GetOutputPort("inputs")
-        controllers = [ctrl.GetSubsystemByName("decoupling_bank_recoupling")]
-        input_groups = [("measurements", n_s), ("noise", n_s), ("reference", n_c), ("feedforward", n_c)]
-    else:
-        command, controllers = _structured_controller(b, blocks, measurements, sp)
-        log_mux = b.AddSystem(Multiplexer([n_s, n_c, n_c]))
-        log_mux.set_name("controller_input")
-        for i, port in enumerate((measurements, sp.GetOutputPort("reference"), sp.GetOutputPort("feedforward"))):
-            b.Connect(port, log_mux.get_input_port(i))
-        controller_input = log_mux.get_output_port(0)
-        input_groups = [("measurements", n_s), ("reference", n_c), ("feedforward", n_c)]
-
-    motion = plant.GetOutputPort("array_motion")
-    holds = []
-    if linear:
-        act = blocks_lib.linear_actuators(blocks, b, nest=not fused)
-        b.Connect(command, act.GetInputPort("force_command"))
-        wrench = telemetry = act.GetOutputPort("wrench")
-        actuator_systems = {"actuators": act.GetSubsystemByName("actuator_pipeline")}
-    elif fused:
-        from .systems.actuators import ActuatorChain
-
-        act = b.AddSystem(ActuatorChain(design, hardware))
-        act.set_name("actuator_chain")
-        b.Connect(command, act.GetInputPort("force_command"))
-        b.Connect(motion, act.GetInputPort("array_motion"))
-        wrench, telemetry = act.GetOutputPort("wrench"), act.GetOutputPort("telemetry")
-        actuator_systems = {"chain": act}
-    else:
-        wrench, telemetry, actuator_systems, holds = _structured_actuators(b, design, hardware, command, motion, dt)
-    if scenario.disturbance is not None:
-        wrench = _add_disturbance(b, design, wrench, scenario.disturbance, profile, n_f)
-    b.Connect(wrench, plant.GetInputPort("wrench"))
-
-    logs = {"plant": LogVectorOutput(plant.GetOutputPort("outputs"), b, dt),
-            "controller_input": LogVectorOutput(controller_input, b, dt),
-            "actuator": LogVectorOutput(telemetry, b, dt)}
+            command, logs = _structured_loop(b, design, hardware, blocks, plant, sp, readout, linear, info)
+            wrench = logs.pop("wrench")
+            info["log_layout"] = {"plant": plant_layout, "controller_input": inputs_layout, "actuator": act_layout}
+        if scenario.disturbance is not None:
+            wrench = _add_disturbance(b, wrench, _disturbance_source(b, design, scenario.disturbance, profile, blocks.n_f))
+        b.Connect(wrench, plant.GetInputPort("wrench"))
+        logs = {name: LogVectorOutput(port, b, period) for name, port in logs.items()}
+        info.update(plant=plant.GetSubsystemByName("modal_dynamics"), closed_loop=False)
     diagram = b.Build()
     diagram.set_name(f"stage_{design.name}_{scenario.name}")
-    groups = blocks_lib.plant_output_groups(blocks)
-    label = {"measurements": sensors.names, "noise": tuple(f"noise.{n}" for n in sensors.names),
-             "reference": tuple(f"reference.{c}" for c in blocks.channels),
-             "feedforward": tuple(f"feedforward.{c}" for c in blocks.channels)}
-    input_names = sum((label[g] for g, _ in input_groups), ())
-    names = {"plant": sum(groups.values(), ()), "controller_input": input_names,
-             "actuator": _telemetry_names(design, linear)}
-    info = {"blocks": blocks, "profile": profile, "plant": plant.GetSubsystemByName("modal_dynamics"),
-            "actuators": actuator_systems, "controllers": controllers, "motion_holds": holds,
-            "sensors": sensors, "log_names": names, "plant_groups": groups, "linear": linear,
-            "controller_input_groups": input_groups, "noise_in_controller": noise_in_controller}
     return diagram, logs, info
+
+
+def _fused_nonlinear(b, design, hardware, blocks, plant, sp, sensors, w, info):
+    """Fast path, nonlinear actuators: C++ plant and fused controller (T_y, SISO bank, T_u in one
+    LinearSystem), one Python block (systems.actuators.SensorActuatorChain: read-out + actuators)."""
+    from .systems.actuators import SensorActuatorChain
+
+    ctrl = blocks_lib.fused_controller(blocks, b)
+    chain = b.AddSystem(SensorActuatorChain(design, hardware, blocks, sensors, w))
+    chain.set_name("sensors_actuators")
+    b.Connect(chain.GetOutputPort("measurements"), ctrl.GetInputPort("measurements"))
+    b.Connect(sp.GetOutputPort("all"), ctrl.GetInputPort("setpoints"))
+    b.Connect(sp.GetOutputPort("all"), chain.GetInputPort("setpoints"))
+    b.Connect(ctrl.GetOutputPort("force_command"), chain.GetInputPort("force_command"))
+    b.Connect(plant.GetOutputPort("outputs"), chain.GetInputPort("plant_outputs"))
+    info["controllers"] = [ctrl.GetSubsystemByName("decoupling_bank_recoupling")]
+    info["actuators"] = {"chain": chain}
+    return chain.GetOutputPort("wrench"), ctrl.GetOutputPort("force_command"), {
+        "plant": plant.GetOutputPort("outputs"), "loop": chain.GetOutputPort("telemetry")}
+
+
+def _structured_loop(b, design, hardware, blocks, plant, sp, sensors, linear, info):
+    """The paper's Fig. 3 as named systems: sensors, T_y, error, C_x ... C_q1, feedforward_sum, T_u, and
+    the actuators (commutation, pa12, motion_hold, halbach; or the linear pipeline)."""
+    n_s, n_c = blocks.n_s, blocks.n_c
+    if linear:
+        readout = blocks_lib.linear_sensors(sensors, b)
+    else:
+        readout = b.AddSystem(blocks_lib.SensorReadout(sensors))
+        readout.set_name("sensors")
+    b.Connect(plant.GetOutputPort("sensor_readings"), readout.GetInputPort("sensor_readings"))
+    b.Connect(sp.GetOutputPort("noise"), readout.GetInputPort("noise"))
+    measurements = readout.GetOutputPort("measurements")
+    command, info["controllers"] = _structured_controller(b, blocks, measurements, sp)
+    log_mux = b.AddSystem(Multiplexer([n_s, n_c, n_c]))
+    log_mux.set_name("controller_input")
+    for i, port in enumerate((measurements, sp.GetOutputPort("reference"), sp.GetOutputPort("feedforward"))):
+        b.Connect(port, log_mux.get_input_port(i))
+    motion = plant.GetOutputPort("array_motion")
+    if linear:
+        act = blocks_lib.linear_actuators(blocks, b)
+        b.Connect(command, act.GetInputPort("force_command"))
+        wrench = telemetry = act.GetOutputPort("wrench")
+        info["actuators"] = {"actuators": act.GetSubsystemByName("actuator_pipeline")}
+    else:
+        wrench, telemetry, info["actuators"], info["motion_holds"] = _structured_actuators(
+            b, design, hardware, command, motion, blocks.dt)
+    return command, {"plant": plant.GetOutputPort("outputs"), "controller_input": log_mux.get_output_port(0),
+                     "actuator": telemetry, "wrench": wrench}
 
 
 def _structured_controller(b, blocks, measurements, sp):
@@ -234,14 +260,6 @@ def _structured_controller(b, blocks, measurements, sp):
     tu = b.AddSystem(blocks_lib.matrix_gain(blocks.T_u, "T_u"))
     b.Connect(ffsum.get_output_port(0), tu.get_input_port(0))
     return tu.get_output_port(0), controllers
-
-
-def _noise_part(b, sp, n_s):
-    """The unit-noise part of the stacked setpoints (fast path: one C++ Demultiplexer)."""
-    split = b.AddSystem(Demultiplexer([n_s, sp.GetOutputPort("all").size() - n_s]))
-    split.set_name("setpoints.noise")
-    b.Connect(sp.GetOutputPort("all"), split.get_input_port(0))
-    return split.get_output_port(0)
 
 
 def _structured_actuators(b, design, hardware, command, motion, dt):
@@ -274,13 +292,13 @@ def _structured_actuators(b, design, hardware, command, motion, dt):
             [hold])
 
 
-def _add_disturbance(b, design, wrench, disturbance, profile, n_f):
-    """wrench + a sampled external force-channel disturbance, each channel's force along its axis at the
-    array centre (instruments.channel_wrench; a TrajectorySource, first-order hold)."""
-    from .instruments import channel_wrench
-
+def _disturbance_source(b, design, disturbance, profile, n_f):
+    """Output port of a sampled external force-channel disturbance as a wrench (6A): each channel's force
+    along its axis at the array centre (instruments.channel_wrench); a TrajectorySource, first-order hold."""
     from pydrake.systems.primitives import TrajectorySource
     from pydrake.trajectories import PiecewisePolynomial
+
+    from .instruments import channel_wrench
 
     t = profile.times
     values = np.array([np.broadcast_to(np.asarray(disturbance(ti), float), (n_f,)) for ti in t])
@@ -288,13 +306,17 @@ def _add_disturbance(b, design, wrench, disturbance, profile, n_f):
         raise ModelError("<scenario>", "disturbance", "non-finite", "the disturbance must return finite forces (N)")
     if len(t) < 2:
         t, values = np.array([0.0, 1.0]), np.vstack([values, values])
-    values = values @ channel_wrench(design).T
-    src = b.AddSystem(TrajectorySource(PiecewisePolynomial.FirstOrderHold(t, values.T)))
+    src = b.AddSystem(TrajectorySource(PiecewisePolynomial.FirstOrderHold(t, (values @ channel_wrench(design).T).T)))
     src.set_name("disturbance")
-    add = b.AddSystem(Adder(2, values.shape[1]))
+    return src.get_output_port(0)
+
+
+def _add_disturbance(b, wrench, disturbance):
+    """wrench + disturbance (C++ Adder "disturbance_sum")."""
+    add = b.AddSystem(Adder(2, wrench.size()))
     add.set_name("disturbance_sum")
     b.Connect(wrench, add.get_input_port(0))
-    b.Connect(src.get_output_port(0), add.get_input_port(1))
+    b.Connect(disturbance, add.get_input_port(1))
     return add.get_output_port(0)
 
 

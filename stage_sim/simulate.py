@@ -17,7 +17,7 @@ import numpy as np
 from pydrake.systems.analysis import Simulator, SimulatorStatus
 from pydrake.systems.framework import EventStatus
 
-from .diagram import Scenario, build_closed_loop, feedforward
+from .diagram import Scenario, build_closed_loop, feedforward, measured_reference
 from .errors import ModelError, SimulationError
 
 # |true tracking error| beyond which a loop counts as unstable: translations (m), rotations (rad), and the
@@ -77,8 +77,9 @@ class SimulationLog:
 
     @property
     def reference(self):
-        """(T, n_c) the setpoint (m, rad); the controller compared it, sensor-filtered, with the readings."""
-        return self.info["profile"].position[:len(self.t)]
+        """(T, n_c) the setpoint (m, rad) at the logged samples; the controller compared it, sensor-filtered,
+        with the readings."""
+        return self.info["profile"].position[::self.info.get("log_every", 1)][:len(self.t)]
 
     @property
     def controller_reference(self):
@@ -120,30 +121,13 @@ class SimulationLog:
 
 
 def _groups(raw, info):
-    """Named signal groups from the raw logs (sizes and names from build_closed_loop's info)."""
+    """Named signal groups from the raw logs (info["log_layout"]: per logger, its groups and their names)."""
     out = {}
-
-    def cut(data, names, groups):
+    for logger, layout in info["log_layout"].items():
         i = 0
-        for group, n in groups:
-            out[group] = NamedSignals(tuple(names[i:i + n]), data[:, i:i + n])
-            i += n
-
-    pg = info["plant_groups"]
-    cut(raw["plant"], info["log_names"]["plant"], [(g, len(v)) for g, v in pg.items()])
-    cut(raw["controller_input"], info["log_names"]["controller_input"], info["controller_input_groups"])
-    if info["noise_in_controller"]:  # the fast linear path logged the noise-free readings and the unit noise
-        m, w = out["measurements"], out.pop("noise")
-        out["measurements"] = NamedSignals(m.names, m.data + w.data * info["sensors"].noise_rms)
-    else:
-        out.pop("noise", None)
-    names = info["log_names"]["actuator"]
-    n_w = info["blocks"].plant.plant.B_wrench.shape[1]
-    if info["linear"]:
-        cut(raw["actuator"], names, [("forces", n_w)])
-    else:
-        n_p = (len(names) - n_w) // 3
-        cut(raw["actuator"], names, [("forces", n_w), ("currents", n_p), ("voltages", n_p), ("saturated", n_p)])
+        for group, names in layout:
+            out[group] = NamedSignals(tuple(names), raw[logger][:, i:i + len(names)])
+            i += len(names)
     return out
 
 
@@ -156,14 +140,19 @@ def _initialize(context, info, scenario):
         off = np.asarray(scenario.initial_offset, float)
         x_p = x_p.copy()
         x_p[:len(off)] += off
-    info["plant"].GetMyMutableContextFromRoot(context).SetDiscreteState(x_p)
+    plant_context = info["plant"].GetMyMutableContextFromRoot(context)
+    if info["closed_loop"]:  # the all-linear fast path: one state [plant, actuators, controllers]
+        plant_context.SetDiscreteState(np.concatenate([x_p, x_a, x_c]))
+        return
+    plant_context.SetDiscreteState(x_p)
     i = 0
     for c in info["controllers"]:  # one fused LinearSystem, or one per channel (states in channel order)
         ctx = c.GetMyMutableContextFromRoot(context)
         n = ctx.get_discrete_state_vector().size()
         ctx.SetDiscreteState(x_c[i:i + n])
         i += n
-    motion = blocks.plant.plant.C_arrays @ x_p
+    cp = blocks.plant.plant
+    motion = cp.C_arrays @ x_p
     for hold in info["motion_holds"]:
         hold.GetMyMutableContextFromRoot(context).SetDiscreteState(motion)
     acts = info["actuators"]
@@ -174,6 +163,9 @@ def _initialize(context, info, scenario):
     for name in ("chain", "pa12"):  # commutated at the initial array positions
         if name in acts:
             acts[name].set_steady_state(acts[name].GetMyMutableContextFromRoot(context), forces, motion)
+    if "chain" in acts and hasattr(acts["chain"], "set_readout"):
+        acts["chain"].set_readout(acts["chain"].GetMyMutableContextFromRoot(context), cp.C_sensors @ x_p,
+                                  measured_reference(blocks, profile)[0], feedforward(blocks, profile)[0])
 
 
 def _divergence(eta, reference, blocks):
@@ -309,6 +301,7 @@ def run(design, hardware, scenario: Scenario, blocks, progress=None) -> Simulati
                               f"{c['t_s']:.4f} s (gap {c['gap_m'] * 1e3:.3f} mm); no results written")
     return SimulationLog(design.path, scenario.name, blocks.channels, times, groups, wall,
                          {"profile": profile, "blocks": blocks, "sensors": info["sensors"], "diagram": diagram,
+                          "log_every": info["log_every"],
                           "first_step_s": first_step, "simulated_s": scenario.duration - blocks.dt,
                           "outside_travel": travel})
 
@@ -383,7 +376,7 @@ def servo_metrics(log, settings):
                              "settling_time_s": st, "band": band, "noise_floor": floor})
     if settings.scan is not None:
         lab = profile.labels
-        n = max(2, int(round(lab["exposure_time"] / profile.dt)))
+        n = max(2, int(round(lab["exposure_time"] / (t[1] - t[0]))))
         window = (t >= lab["constant_start"]) & (t <= lab["constant_end"])
         ma, msd = moving_stats(e[window], n)
         out["scan"] = {"channel": ch[lab["scan_channel"]], "window_s": [lab["constant_start"], lab["constant_end"]],

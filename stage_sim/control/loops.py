@@ -83,35 +83,54 @@ class LoopBlocks:
     def actuator_bank(self):
         return tuple(block_diag(*[m] * self.n_f) for m in self.actuator)
 
-    def closed_loop_matrix(self):
-        """A_cl of x = [plant, actuators, controllers] with zero references (MIMO, all coupling)."""
-        p = self.plant
+    def closed_loop_system(self, noise_rms=None):
+        """The whole linear loop as one discrete affine system x' = A x + B v + f0, y = C x + D v, state
+        x = [plant, actuators, controllers] (MIMO, all coupling), inputs v = [unit sensor noise w (S),
+        reference r (n_c), feedforward u_ff (n_c), external wrench d (6A)], outputs y = [plant outputs
+        (C_sensors; C_arrays; C_modal), measurements C_sensors x_p + diag(noise_rms) w (S), r, u_ff,
+        actuator wrench G F (6A)]. With e = r - T_y (C_sensors x_p + diag(noise_rms) w),
+        u = T_u (Cc x_c + Dc e + u_ff), F = Ca x_a + Da u: x_p' = Ad x_p + Bd F + Bd_wrench d + gd,
+        x_a' = Aa x_a + Ba u, x_c' = Ac x_c + Bc e. Returns (A, B, C, D, f0)."""
+        p, cp = self.plant, self.plant.plant
         Aa, Ba, Ca, Da = self.actuator_bank()
         Ac, Bc, Cc, Dc = self.controller_bank()
-        Cs = p.plant.C_sensors
-        E = -self.T_y @ Cs  # e = E x_p
-        npl, na, nc = p.Ad.shape[0], Aa.shape[0], Ac.shape[0]
-        # u = T_u (Cc x_c + Dc E x_p); F = Ca x_a + Da u
-        nf = self.n_f
-        U = np.hstack([self.T_u @ Dc @ E, np.zeros((nf, na)), self.T_u @ Cc])
-        Fm = np.hstack([np.zeros((nf, npl)), Ca, np.zeros((nf, nc))]) + Da @ U
-        A = np.zeros((npl + na + nc,) * 2)
+        ns, nc, nf, nw = self.n_s, self.n_c, self.n_f, p.Bd_wrench.shape[1]
+        N = np.diag(np.zeros(ns) if noise_rms is None else np.asarray(noise_rms, float))
+        npl, na, nk = p.Ad.shape[0], Aa.shape[0], Ac.shape[0]
+        E = -self.T_y @ cp.C_sensors  # e = E x_p + Ev v
+        Ev = np.hstack([-self.T_y @ N, np.eye(nc), np.zeros((nc, nc + nw))])
+        U = np.hstack([self.T_u @ Dc @ E, np.zeros((nf, na)), self.T_u @ Cc])  # u = U x + Uv v
+        Uv = self.T_u @ (Dc @ Ev + np.hstack([np.zeros((nc, ns + nc)), np.eye(nc), np.zeros((nc, nw))]))
+        Fm = np.hstack([np.zeros((nf, npl)), Ca, np.zeros((nf, nk))]) + Da @ U  # F = Fm x + Da Uv v
+        Dist = np.hstack([np.zeros((npl, ns + 2 * nc)), p.Bd_wrench])
+        A = np.zeros((npl + na + nk,) * 2)
         A[:npl] = p.Bd @ Fm
         A[:npl, :npl] += p.Ad
         A[npl:npl + na] = Ba @ U
         A[npl:npl + na, npl:npl + na] += Aa
         A[npl + na:, :npl] = Bc @ E
         A[npl + na:, npl + na:] = Ac
-        return A
+        B = np.vstack([p.Bd @ Da @ Uv + Dist, Ba @ Uv, Bc @ Ev])
+        outputs = np.vstack([cp.C_sensors, cp.C_arrays, cp.C_modal])
+        n_v = B.shape[1]
+        C = np.vstack([np.hstack([outputs, np.zeros((len(outputs), na + nk))]),
+                       np.hstack([cp.C_sensors, np.zeros((ns, na + nk))]),
+                       np.zeros((2 * nc, A.shape[0])), cp.actuator_gain @ Fm])
+        D = np.vstack([np.zeros((len(outputs), n_v)), np.hstack([N, np.zeros((ns, n_v - ns))]),
+                       np.eye(2 * nc, n_v, ns), cp.actuator_gain @ Da @ Uv])
+        f0 = np.concatenate([p.gd, np.zeros(na + nk)])
+        return A, B, C, D, f0
+
+    def closed_loop_matrix(self):
+        """A_cl of x = [plant, actuators, controllers] with zero references (MIMO, all coupling)."""
+        return self.closed_loop_system()[0]
 
     def closed_loop_input(self, r, ff):
         """Constant term c of x_{k+1} = A_cl x_k + c for constant reference r and feedforward ff
         (gravity included), same state order as closed_loop_matrix."""
-        p = self.plant
-        Aa, Ba, Ca, Da = self.actuator_bank()
-        Ac, Bc, Cc, Dc = self.controller_bank()
-        u = self.T_u @ (Dc @ r + ff)
-        return np.concatenate([p.gd + p.Bd @ Da @ u, Ba @ u, Bc @ r])
+        _, B, _, _, f0 = self.closed_loop_system()
+        v = np.concatenate([np.zeros(self.n_s), r, ff, np.zeros(B.shape[1] - self.n_s - 2 * self.n_c)])
+        return B @ v + f0
 
     def equilibrium(self, r, ff):
         """Closed-loop fixed point (x_plant, x_actuators, x_controller) holding r with feedforward ff:

@@ -22,7 +22,7 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 from ..actuation import Actuators, OutsideForceMap
 from ..amplifier import amplifier_step, current_loop
 from ..instruments import telemetry_names
-from .kernels import chain_step
+from .kernels import chain_step, predicted_readout, readout
 
 
 class ActuatorModel:
@@ -152,6 +152,24 @@ class HalbachActuators(LeafSystem):
         output.SetFromVector(self.model.actuators.wrench(phi, self._currents.Eval(context)))
 
 
+class _ChainStep:
+    """kernels.chain_step with its constants and output buffers: (wrench, telemetry, amplifier state) of
+    one period; an array off the force map raises OutsideForceMap naming it and the time."""
+
+    def __init__(self, model):
+        self.model = model
+        self.args = model.kernel_args()
+        self.out = (np.empty(model.n_wrench), np.empty(model.n_wrench + 3 * model.n_phases), np.empty(2 * model.n_phases))
+
+    def __call__(self, force, motion, amp, t):
+        off = chain_step(force, motion, amp, *self.out, *self.args)
+        if off >= 0:
+            act = self.model.actuators
+            u, v, gap, _ = act.array_coordinates(motion)
+            raise OutsideForceMap(f"t = {t:.4f} s: " + act.outside_message(off, u[off], v[off], gap[off]))
+        return self.out
+
+
 class ActuatorChain(_Discrete):
     """Commutation, PA12Amplifiers and HalbachActuators in one discrete update (one Python callback,
     kernels.chain_step).
@@ -168,28 +186,87 @@ class ActuatorChain(_Discrete):
                          [("wrench", lambda m: m.n_wrench), ("telemetry", tel)],
                          [("amplifier", lambda m: 2 * m.n_phases)])
         self.telemetry_names = telemetry_names(design)
-        self._kernel = self.model.kernel_args()
-        m = self.model
-        self._out = (np.empty(m.n_wrench), np.empty(tel(m)), np.empty(2 * m.n_phases))
+        self._step = _ChainStep(self.model)
         self._force, self._motion = self._inputs
 
     def _update(self, context, state):
-        force, motion = self._force.Eval(context), self._motion.Eval(context)
-        amp = context.get_discrete_state(2).get_value()
-        w, tel, new = self._out
-        off = chain_step(force, motion, amp, w, tel, new, *self._kernel)
-        if off >= 0:
-            u, v, gap, _ = self.model.actuators.array_coordinates(motion)
-            raise OutsideForceMap(f"t = {context.get_time():.4f} s: "
-                                  + self.model.actuators.outside_message(off, u[off], v[off], gap[off]))
-        state.set_value(0, w)
-        state.set_value(1, tel)
-        state.set_value(2, new)
+        amp = context.get_discrete_state(self._groups["amplifier"]).get_value()
+        w, tel, new = self._step(self._force.Eval(context), self._motion.Eval(context), amp, context.get_time())
+        state.set_value(self._groups["wrench"], w)
+        state.set_value(self._groups["telemetry"], tel)
+        state.set_value(self._groups["amplifier"], new)
 
     def set_steady_state(self, context, forces, motion=None):
         """Start holding the force command `forces` (2A,) at rest at the arrays' positions in `motion` (6A)."""
-        m = self.model
+        m, g = self.model, self._groups
         current, integral, held = m.steady_state(forces, motion)
-        context.SetDiscreteState(0, held)
-        context.SetDiscreteState(1, np.concatenate((held, current, np.zeros(2 * m.n_phases))))
-        context.SetDiscreteState(2, np.concatenate((current, integral)))
+        context.SetDiscreteState(g["wrench"], held)
+        tel = context.get_discrete_state(g["telemetry"]).size()
+        context.SetDiscreteState(g["telemetry"], np.concatenate((np.zeros(tel - m.n_wrench - 3 * m.n_phases), held,
+                                                                 current, np.zeros(2 * m.n_phases))))
+        context.SetDiscreteState(g["amplifier"], np.concatenate((current, integral)))
+
+
+class SensorActuatorChain(_Discrete):
+    """The fast path's one Python block: the actuator chain (ActuatorChain's step) plus the sensor
+    read-out, in one discrete update (one Python callback per period).
+
+    Inputs force_command (2A), plant_outputs (the modal plant's stacked outputs: sensor readings S, array
+    motion 6A, modal coordinates and rates) and setpoints ([unit noise S, reference n_c, feedforward n_c]).
+    The read-out the controller uses at the next sample, clip/quantize(y_{k+1} + sigma w_{k+1})
+    (sensors.SensorModel.read), is computed now from the sampled plant (y_{k+1} = C_s (Ad x_k +
+    Bd_wrench W_k + gd), x_k read off the plant outputs, W_k the wrench held over the period) and held as
+    the state output `measurements`: the numbers a feed-through read-out gives at t_{k+1}. Outputs wrench
+    (6A) and telemetry = [measurements S, reference n_c, feedforward n_c, wrench 6A, currents, voltages,
+    saturated 3A each] (one logger).
+    """
+
+    def __init__(self, design, hardware, blocks, sensors, noise):
+        """blocks: control.loops.LoopBlocks (the sampled plant); sensors: sensors.SensorModel; noise (T, S)
+        unit samples, one per period (the setpoints' noise track)."""
+        p, cp = blocks.plant, blocks.plant.plant
+        ns, nc, n_arr, n_mod = blocks.n_s, blocks.n_c, cp.C_arrays.shape[0], cp.C_modal.shape[0]
+        super().__init__(design, hardware, [("force_command", lambda m: m.n_forces),
+                                            ("plant_outputs", ns + n_arr + n_mod), ("setpoints", ns + 2 * nc)],
+                         [("wrench", lambda m: m.n_wrench), ("telemetry", lambda m: ns + 2 * nc + m.n_wrench + 3 * m.n_phases),
+                          ("measurements", ns)],
+                         [("amplifier", lambda m: 2 * m.n_phases)])
+        ahead = cp.C_sensors @ p.Ad  # (S, nx) on x = [eta, eta' (the C_modal rows), sensor states (C_sensors rows)]
+        predict = np.zeros((ns, ns + n_arr + n_mod))
+        predict[:, :ns] = ahead[:, n_mod:]
+        predict[:, ns + n_arr:] = ahead[:, :n_mod]
+        self._readout = (predict, np.ascontiguousarray(cp.C_sensors @ p.Bd_wrench), cp.C_sensors @ p.gd)
+        self._sensors = (sensors.noise_rms, sensors.low, sensors.high, sensors.resolution)
+        self._noise, self._dt = np.asarray(noise, float), blocks.dt
+        self._motion = slice(ns, ns + n_arr)
+        self._skip = ns  # the setpoints' noise part is not logged
+        self._step = _ChainStep(self.model)
+        self._m = np.empty(ns)
+
+    def _update(self, context, state):
+        g = self._groups
+        force, outputs, setpoints = (port.Eval(context) for port in self._inputs)
+        held = context.get_discrete_state(g["wrench"]).get_value()  # the wrench over [t_k, t_k+1)
+        amp = context.get_discrete_state(g["amplifier"]).get_value()
+        t = context.get_time()
+        k = min(int(round(t / self._dt)) + 1, len(self._noise) - 1)
+        predicted_readout(outputs, held, *self._readout, self._noise[k], *self._sensors, self._m)
+        w, tel, new = self._step(force, outputs[self._motion], amp, t)
+        state.set_value(g["wrench"], w)
+        state.set_value(g["telemetry"], np.concatenate((self._m, setpoints[self._skip:], tel)))
+        state.set_value(g["measurements"], self._m)
+        state.set_value(g["amplifier"], new)
+
+    set_steady_state = ActuatorChain.set_steady_state
+
+    def set_readout(self, context, readings, reference, feedforward):
+        """Start with the read-out of the sensor readings (S,) (noise sample 0) held, and the telemetry's
+        controller part [measurements, reference, feedforward] (call after set_steady_state)."""
+        g = self._groups
+        m = np.empty(len(readings))
+        readout(np.asarray(readings, float), self._noise[0], *self._sensors, m)
+        context.SetDiscreteState(g["measurements"], m)
+        tel = context.get_discrete_state(g["telemetry"]).get_value().copy()
+        head = np.concatenate((m, reference, feedforward))
+        tel[:len(head)] = head
+        context.SetDiscreteState(g["telemetry"], tel)

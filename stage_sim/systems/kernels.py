@@ -128,3 +128,20 @@ def readout(y, w, sigma, low, high, resolution, out):
     for i in range(y.shape[0]):
         v = min(max(y[i] + sigma[i] * w[i], low[i]), high[i])
         out[i] = np.round(v / resolution[i]) * resolution[i]
+
+
+@njit(cache=True)
+def predicted_readout(outputs, wrench, predict, wrench_gain, drift, w, sigma, low, high, resolution, out):
+    """The sensor read-out one period ahead: y' = predict @ outputs + wrench_gain @ wrench + drift (the
+    sampled plant's filtered sensor readings at the next sample, from this sample's plant outputs and the
+    wrench held over the period), then `readout` with the next noise sample w."""
+    n = out.shape[0]
+    y = np.empty(n)
+    for i in range(n):
+        acc = drift[i]
+        for j in range(outputs.shape[0]):
+            acc += predict[i, j] * outputs[j]
+        for j in range(wrench.shape[0]):
+            acc += wrench_gain[i, j] * wrench[j]
+        y[i] = acc
+    readout(y, w, sigma, low, high, resolution, out)

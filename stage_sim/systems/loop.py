@@ -142,23 +142,43 @@ def linear_sensors(model: SensorModel, parent) -> Group:
     return g.finish()
 
 
-def fused_controller(blocks, noise_rms, parent) -> Group:
+def fused_controller(blocks, parent) -> Group:
     """Group "controller" (fast path, added flat): T_y, the SISO bank and T_u fused into one LinearSystem.
 
-    Inputs `measurements` (S) and `setpoints` (S unit noise samples, reference n_c, feedforward n_c);
-    output `force_command` (F) = T_u (C(r - T_y (y + diag(noise_rms) w)) + u_ff), so the linear option
-    adds the sensor noise here at no cost (noise_rms = 0 when a read-out upstream added it); `inputs`
-    is its stacked input [y, w, r, u_ff] (logged)."""
+    Inputs `measurements` (S) and `setpoints` (S unit noise samples, unused here: the read-out upstream
+    adds the noise; reference n_c; feedforward n_c); output `force_command` (F) = T_u (C(r - T_y y) + u_ff)."""
     A, B, C, D = blocks.controller_bank()
     Ty, Tu, n, ns = blocks.T_y, blocks.T_u, blocks.n_c, blocks.n_s
-    E = np.hstack([-Ty, -Ty @ np.diag(noise_rms), np.eye(n), np.zeros((n, n))])  # e = E v
+    E = np.hstack([-Ty, np.zeros((n, ns)), np.eye(n), np.zeros((n, n))])  # e = E v
     F = np.hstack([np.zeros((n, 2 * ns + n)), np.eye(n)])  # u_ff = F v
     g = Group(parent, "controller", False)
     mux = g.add(Multiplexer([ns, ns + 2 * n]), "inputs")
     lin = g.add(LinearSystem(A, B @ E, Tu @ C, Tu @ (D @ E + F), blocks.dt), "decoupling_bank_recoupling")
     g.inputs["measurements"], g.inputs["setpoints"] = mux.get_input_port(0), mux.get_input_port(1)
     g.builder.Connect(mux.get_output_port(0), lin.get_input_port(0))
-    g.outputs["force_command"], g.outputs["inputs"] = lin.get_output_port(0), mux.get_output_port(0)
+    g.outputs["force_command"] = lin.get_output_port(0)
+    return g.finish()
+
+
+def closed_loop(blocks, noise_rms, parent, disturbance=False) -> Group:
+    """Group "loop" (fast path of the all-linear option, added flat): plant, actuators, T_y, the SISO bank
+    and T_u as one C++ AffineSystem "dynamics" (control.loops.LoopBlocks.closed_loop_system), state
+    [plant, actuators, controllers]. Inputs `setpoints` ([unit noise S, reference n_c, feedforward n_c])
+    and, with `disturbance`, `disturbance` (6A wrench); output `outputs` = [plant outputs, measurements S,
+    reference n_c, feedforward n_c, actuator wrench 6A]."""
+    A, B, C, D, f0 = blocks.closed_loop_system(noise_rms)
+    n_in = blocks.n_s + 2 * blocks.n_c
+    if not disturbance:
+        B, D = B[:, :n_in], D[:, :n_in]
+    g = Group(parent, "loop", False)
+    sys = g.add(AffineSystem(A, B, f0, C, D, np.zeros(C.shape[0]), blocks.dt), "dynamics")
+    if disturbance:
+        mux = g.add(Multiplexer([n_in, B.shape[1] - n_in]), "inputs")
+        g.builder.Connect(mux.get_output_port(0), sys.get_input_port(0))
+        g.inputs["setpoints"], g.inputs["disturbance"] = mux.get_input_port(0), mux.get_input_port(1)
+    else:
+        g.inputs["setpoints"] = sys.get_input_port(0)
+    g.outputs["outputs"] = sys.get_output_port(0)
     return g.finish()
 
 
