@@ -33,6 +33,7 @@ from .instruments import array_names, thrust_axes
 from .magnetics import build_motor, commutate, peak_current
 
 MAP_MARGIN = 0.5e-3  # m: the map reaches this far beyond the transverse travel of the winding's legs
+MAPS_IN_MEMORY = 16  # force maps kept in memory (each ~0.5 MB): one per magnet and winding geometry in use
 
 
 class OutsideForceMap(SimulationError):
@@ -58,7 +59,7 @@ def map_spec(design, hardware, motor=None):
     return force_map_spec(motor, design, hardware, v_range=v_range, v_count=2 * round(v_range / 1.25e-3) + 1)
 
 
-@functools.lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=MAPS_IN_MEMORY)
 def _cached_map(spec):
     return build_force_map(spec)
 
@@ -166,5 +167,5 @@ class Actuators:
     def kernel_args(self):
         """Constants of systems.kernels.chain_step for these actuators (force table, frames, law)."""
         m = self.motor
-        return (self.force_map.table, np.ascontiguousarray(self.frames), self.law == "map", m.park,
+        return (*self.force_map.table, np.ascontiguousarray(self.frames), self.law == "map", m.park,
                 m.wavenumber, m.nominal_gap)

@@ -223,12 +223,23 @@ def _superpose(spec, single, divisions):
 # the map
 # ----------------------------------------------------------------------------------------------
 class ForceTable(NamedTuple):
-    """Spline coefficients and grid of a force map, as the numba kernels take them."""
+    """Spline coefficients and grid of a force map, as the numba kernels take them (two plain arrays: a
+    NamedTuple argument costs ~5 us of unboxing per kernel call)."""
 
     coefficients: np.ndarray  # (n_u + 2, n_v + 2, n_g + 2, 18) B-spline coefficients, phase-major
-    lower: np.ndarray  # (3,) first grid point in u, v, g (m)
-    step: np.ndarray  # (3,)
-    count: np.ndarray  # (3,) int64 grid points
+    grid: np.ndarray  # (3, 3): rows first grid point (m), step (m), point count; columns u, v, g
+
+    @property
+    def lower(self):
+        return self.grid[0]
+
+    @property
+    def step(self):
+        return self.grid[1]
+
+    @property
+    def count(self):
+        return self.grid[2].astype(int)
 
 
 @dataclass(frozen=True, eq=False)
@@ -244,14 +255,14 @@ class ForceMap:
     def evaluate(self, u, v, gap):
         """Interpolated values (..., 3, 6) and in-range flags (...); NaN where out of range."""
         u, v, gap = np.broadcast_arrays(*(np.asarray(a, float) for a in (u, v, gap)))
-        out, ok = evaluate_many(self.table, u.ravel(), v.ravel(), gap.ravel())
+        out, ok = evaluate_many(*self.table, u.ravel(), v.ravel(), gap.ravel())
         return out.reshape(u.shape + (3, 6)), ok.reshape(u.shape)
 
     def commutate(self, f_thrust, f_vertical, u, v, gap):
         """Minimum-norm phase currents (..., 3) (A) for the commanded thrust Fu and vertical force Fz (N)
         at (u, v, gap), and in-range flags (...); NaN where out of range."""
         arrays = np.broadcast_arrays(*(np.asarray(a, float) for a in (f_thrust, f_vertical, u, v, gap)))
-        out, ok = commutate_many(self.table, *(a.ravel() for a in arrays))
+        out, ok = commutate_many(*self.table, *(a.ravel() for a in arrays))
         return out.reshape(arrays[0].shape + (3,)), ok.reshape(arrays[0].shape)
 
 
@@ -398,9 +409,8 @@ def force_table(spec, values):
     c = values.reshape(values.shape[:3] + (18,))
     for axis, g in enumerate(grids):
         c = np.moveaxis(np.tensordot(spline_matrix(g[2]), c, axes=(1, axis)), 0, axis)
-    return ForceTable(np.ascontiguousarray(c), np.array([g[0] for g in grids], float),
-                      np.array([(g[1] - g[0]) / (g[2] - 1) for g in grids]),
-                      np.array([g[2] for g in grids], np.int64))
+    return ForceTable(np.ascontiguousarray(c), np.array([[g[0] for g in grids], [(g[1] - g[0]) / (g[2] - 1) for g in grids],
+                                                         [g[2] for g in grids]], float))
 
 
 def _checksum(key, values):
@@ -449,31 +459,32 @@ def build_force_map(spec, cache=True, progress=None):
 # ----------------------------------------------------------------------------------------------
 @njit(cache=True)
 def _cell(x, lower, step, count):
-    """Cell index i (0..count-2), the uniform cubic B-spline weights (4,) of x in it, and the range flag."""
+    """Cell index i (0..count-2), the position f in it (0..1) and the range flag (False for NaN too)."""
     t = (x - lower) / step
-    ok = t >= -1e-9 and t <= count - 1 + 1e-9  # False for NaN too
-    i = min(max(int(math.floor(t)), 0), count - 2) if ok else 0
-    f = t - i
-    w = np.empty(4)
-    g = 1.0 - f
-    w[0] = g * g * g / 6.0
-    w[1] = (3.0 * f * f * f - 6.0 * f * f + 4.0) / 6.0
-    w[2] = (-3.0 * f * f * f + 3.0 * f * f + 3.0 * f + 1.0) / 6.0
-    w[3] = f * f * f / 6.0
-    return i, w, ok
+    ok = t >= -1e-9 and t <= count - 1 + 1e-9
+    i = min(max(int(math.floor(t)), 0), int(count) - 2) if ok else 0
+    return i, t - i, ok
 
 
 @njit(cache=True)
-def evaluate_into(table, u, v, gap, out):
+def _weights(f):
+    """The four uniform cubic B-spline weights at position f (0..1) of a cell."""
+    g = 1.0 - f
+    return (g * g * g / 6.0, (3.0 * f * f * f - 6.0 * f * f + 4.0) / 6.0,
+            (-3.0 * f * f * f + 3.0 * f * f + 3.0 * f + 1.0) / 6.0, f * f * f / 6.0)
+
+
+@njit(cache=True)
+def evaluate_into(coefficients, grid, u, v, gap, out):
     """Write the map at (u, v, gap) (m) into out (18,) ([Fu, Fv, Fz, Tu, Tv, Tz] per phase A, B, C; N/A,
-    N m/A); returns False, and writes NaN, if the point is off the grid."""
-    c = table.coefficients
-    i, wu, oku = _cell(u, table.lower[0], table.step[0], table.count[0])
-    j, wv, okv = _cell(v, table.lower[1], table.step[1], table.count[1])
-    k, wg, okg = _cell(gap, table.lower[2], table.step[2], table.count[2])
+    N m/A); returns False, and writes NaN, if the point is off the grid (ForceTable fields as arguments)."""
+    i, fu, oku = _cell(u, grid[0, 0], grid[1, 0], grid[2, 0])
+    j, fv, okv = _cell(v, grid[0, 1], grid[1, 1], grid[2, 1])
+    k, fg, okg = _cell(gap, grid[0, 2], grid[1, 2], grid[2, 2])
     if not (oku and okv and okg):
         out[:] = np.nan
         return False
+    wu, wv, wg = _weights(fu), _weights(fv), _weights(fg)
     out[:] = 0.0
     for a in range(4):
         for b in range(4):
@@ -481,16 +492,16 @@ def evaluate_into(table, u, v, gap, out):
             for d in range(4):
                 w = wab * wg[d]
                 for n in range(18):
-                    out[n] += w * c[i + a, j + b, k + d, n]
+                    out[n] += w * coefficients[i + a, j + b, k + d, n]
     return True
 
 
 @njit(cache=True)
-def evaluate(table, u, v, gap):
+def evaluate(coefficients, grid, u, v, gap):
     """(values (3, 6), ok): [Fu, Fv, Fz, Tu, Tv, Tz] on the array per ampere of phase A, B, C at array
     displacement (u, v) and gap (m); ok = False (values NaN) off the grid."""
     out = np.empty(18)
-    ok = evaluate_into(table, u, v, gap, out)
+    ok = evaluate_into(coefficients, grid, u, v, gap, out)
     return out.reshape(3, 6), ok
 
 
@@ -513,13 +524,13 @@ def min_norm_currents(rows, t0, z0, stride, f_thrust, f_vertical, out):
 
 
 @njit(cache=True)
-def commutate(table, f_thrust, f_vertical, u, v, gap):
+def commutate(coefficients, grid, f_thrust, f_vertical, u, v, gap):
     """(currents (3,), ok): minimum-norm phase currents giving the thrust Fu and vertical force Fz
     (f_thrust, f_vertical) (N) with the Fu, Fz rows of the map at (u, v, gap); ok = False (currents NaN)
     off the grid."""
     vals = np.empty(18)
     currents = np.empty(3)
-    if not evaluate_into(table, u, v, gap, vals):
+    if not evaluate_into(coefficients, grid, u, v, gap, vals):
         currents[:] = np.nan
         return currents, False
     min_norm_currents(vals, 0, 2, 6, f_thrust, f_vertical, currents)
@@ -527,24 +538,24 @@ def commutate(table, f_thrust, f_vertical, u, v, gap):
 
 
 @njit(cache=True)
-def evaluate_many(table, u, v, gap):
+def evaluate_many(coefficients, grid, u, v, gap):
     """`evaluate` at n points (n,): (values (n, 3, 6), ok (n,))."""
     n = u.shape[0]
     out = np.empty((n, 18))
     ok = np.empty(n, np.bool_)
     for m in range(n):
-        ok[m] = evaluate_into(table, u[m], v[m], gap[m], out[m])
+        ok[m] = evaluate_into(coefficients, grid, u[m], v[m], gap[m], out[m])
     return out.reshape(n, 3, 6), ok
 
 
 @njit(cache=True)
-def commutate_many(table, f_thrust, f_vertical, u, v, gap):
+def commutate_many(coefficients, grid, f_thrust, f_vertical, u, v, gap):
     """`commutate` at n points (n,): (currents (n, 3), ok (n,))."""
     n = u.shape[0]
     out = np.empty((n, 3))
     ok = np.empty(n, np.bool_)
     for m in range(n):
-        cur, ok[m] = commutate(table, f_thrust[m], f_vertical[m], u[m], v[m], gap[m])
+        cur, ok[m] = commutate(coefficients, grid, f_thrust[m], f_vertical[m], u[m], v[m], gap[m])
         out[m] = cur
     return out, ok
 

@@ -207,7 +207,7 @@ def test_spline_c1(force_map):
             for x in (-eps - delta, -eps, eps, eps + delta):
                 p = point.copy()
                 p[axis] += x
-                values, ok = fm.evaluate(table, *p)
+                values, ok = fm.evaluate(*table, *p)
                 assert ok
                 at.append(values / scale)
             assert np.abs(at[2] - at[1]).max() < 1e-9
@@ -228,11 +228,11 @@ def test_grid_values_and_out_of_range(force_map):
         for bound, outside in ((grid[0], -1e-7), (grid[1], 1e-7)):
             p = centre.copy()
             p[axis] = bound
-            inside_values, inside_ok = fm.evaluate(table, *p)
+            inside_values, inside_ok = fm.evaluate(*table, *p)
             assert inside_ok and np.isfinite(inside_values).all()
             p[axis] = bound + outside
-            values, ok = fm.evaluate(table, *p)
-            currents, cok = fm.commutate(table, 1.0, 1.0, *p)
+            values, ok = fm.evaluate(*table, *p)
+            currents, cok = fm.commutate(*table, 1.0, 1.0, *p)
             assert not ok and not cok and np.isnan(values).all() and np.isnan(currents).all()
     values, ok = force_map.evaluate([np.nan, 0.0], [0.0, 0.0], [1e-3, 6e-3])
     assert not ok.any() and np.isnan(values).all()
@@ -256,7 +256,7 @@ def test_map_commutation(force_map):
     np.testing.assert_allclose(delivered, f, rtol=0, atol=1e-9 * np.abs(f).max())
     minimum = np.einsum("npf,nf->np", np.linalg.pinv(rows), f)
     np.testing.assert_allclose(currents, minimum, rtol=0, atol=1e-9 * np.abs(minimum).max())
-    single, sok = fm.commutate(force_map.table, f[0, 0], f[0, 1], u[0], v[0], g[0])
+    single, sok = fm.commutate(*force_map.table, f[0, 0], f[0, 1], u[0], v[0], g[0])
     assert sok and np.array_equal(single, currents[0])
 
 

@@ -22,7 +22,7 @@ from ..forcemap import evaluate_into, min_norm_currents
 
 @njit(cache=True)
 def chain_step(force, motion, amp, out_wrench, out_telemetry, out_amp,
-               table, frames, map_law, park, wavenumber, gap0,
+               coefficients, grid, frames, map_law, park, wavenumber, gap0,
                full, probe, step, decay, kp, ki, resistance, lim_i, lim_v, substeps):
     """One controller period for the A arrays (A = frames.shape[0]); writes the wrench (6A, stage axes),
     the telemetry (wrench 6A, period-average currents 3A, end-of-period voltages 3A, saturation flags 3A)
@@ -45,7 +45,7 @@ def chain_step(force, motion, amp, out_wrench, out_telemetry, out_amp,
                 local[i] += frames[a, j, i] * motion[3 * a + j]
                 rate[i] += frames[a, j, i] * motion[3 * na + 3 * a + j]
         gap = gap0 + local[2]
-        if not evaluate_into(table, local[0], local[1], gap, phi[a]):
+        if not evaluate_into(coefficients, grid, local[0], local[1], gap, phi[a]):
             return a
         ft, fz = force[2 * a], force[2 * a + 1]
         if map_law:
