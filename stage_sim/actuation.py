@@ -33,7 +33,7 @@ from .instruments import array_names, thrust_axes
 from .magnetics import build_motor, commutate, peak_current
 
 MAP_MARGIN = 0.5e-3  # m: the map reaches this far beyond the transverse travel of the winding's legs
-MAPS_IN_MEMORY = 16  # force maps kept in memory (each ~0.5 MB): one per magnet and winding geometry in use
+MAPS_IN_MEMORY = 16  # force maps kept in memory (each ~4 MB): one per magnet and winding geometry in use
 
 
 class OutsideForceMap(SimulationError):
