@@ -50,25 +50,17 @@ def _thickness(design, part):
     return g.rib_width if part == RIB else g.diagonal_width
 
 
-def write_inp(path, design, mesh, n_modes):
-    """Complete CalculiX/Abaqus deck: nodes, S4 elements by part, materials, shell sections, *FREQUENCY.
+def deck_sections(design, mesh):
+    """The deck's shell section of every part present in the mesh: {part: (E (Pa), nu, thickness t (m),
+    offset e (m) of the section's middle from the nodes, along the normal), density (kg/m^3))}.
 
-    SI units (m, kg, Pa): CalculiX prints frequencies in Hz. Rib parts carry the FE model's effective
-    density (true rib volume / shell volume, see fem.assembly); the magnet-bonded base is an
-    equivalent offset single layer (equivalent_layer). 6 + n_modes eigenvalues are requested because
-    the six rigid-body modes come first in a free-free analysis.
+    Rib parts carry the FE model's effective density (true rib volume / shell volume, see
+    fem.assembly); the magnet-bonded base is an equivalent offset single layer (equivalent_layer).
     """
     table = part_sections(design, mesh)
     al = design.stage_material
-    lines = ["*HEADING", f"stage-sim {design.name}: free-free modes (SI units: m, kg, s, Pa)", "*NODE, NSET=NALL"]
-    lines += [f"{i + 1}, {x:.9e}, {y:.9e}, {z:.9e}" for i, (x, y, z) in enumerate(mesh.nodes)]
-    for part, name in _SET_NAMES.items():
-        idx = np.flatnonzero(mesh.part == part)
-        if len(idx) == 0:
-            continue
-        lines.append(f"*ELEMENT, TYPE=S4, ELSET={name}")
-        lines += [f"{e + 1}, " + ", ".join(str(n + 1) for n in mesh.quads[e]) for e in idx]
-    for part, name in _SET_NAMES.items():
+    out = {}
+    for part in _SET_NAMES:
         if not np.any(mesh.part == part):
             continue
         A, B, D, _, _, I0, _, _ = table[part]
@@ -77,10 +69,31 @@ def write_inp(path, design, mesh, n_modes):
         else:
             t = _thickness(design, part)
             E, nu, e, rho = al.youngs_modulus, al.poisson_ratio, 0.0, I0 / t
-        rho = max(rho, 1e-6 * al.density)  # a vanished diagonal: CalculiX needs a positive density
+        out[part] = (E, nu, t, e, max(rho, 1e-6 * al.density))  # a vanished diagonal: CalculiX needs rho > 0
+    return out
+
+
+def write_inp(path, design, mesh, n_modes):
+    """Complete CalculiX/Abaqus deck: nodes, S4 elements by part, materials, shell sections, *FREQUENCY.
+
+    SI units (m, kg, Pa): CalculiX prints frequencies in Hz. Sections: deck_sections. 6 + n_modes
+    eigenvalues are requested because the six rigid-body modes come first in a free-free analysis.
+    Element k of the deck is mesh.quads[k - 1], node k is mesh.nodes[k - 1]. The output request is
+    what the import (modal_import) reads: the displacements U of every mode in the .frd, on the
+    expanded 8-node bricks (OUTPUT=3D) whose through-thickness node pairs give the shell rotations;
+    CalculiX normalizes each mode to U^T M U = 1.
+    """
+    lines = ["*HEADING", f"stage-sim {design.name}: free-free modes (SI units: m, kg, s, Pa)", "*NODE, NSET=NALL"]
+    lines += [f"{i + 1}, {x:.9e}, {y:.9e}, {z:.9e}" for i, (x, y, z) in enumerate(mesh.nodes)]
+    sections = deck_sections(design, mesh)
+    for part in sections:
+        lines.append(f"*ELEMENT, TYPE=S4, ELSET={_SET_NAMES[part]}")
+        lines += [f"{e + 1}, " + ", ".join(str(n + 1) for n in mesh.quads[e]) for e in np.flatnonzero(mesh.part == part)]
+    for part, (E, nu, t, e, rho) in sections.items():
+        name = _SET_NAMES[part]
         lines += [f"*MATERIAL, NAME=M_{name}", "*ELASTIC", f"{E:.9e}, {nu:.6f}", "*DENSITY", f"{rho:.9e}"]
         lines += [f"*SHELL SECTION, ELSET={name}, MATERIAL=M_{name}, OFFSET={-e / t:.9f}", f"{t:.9e}"]
-    lines += ["*STEP", "*FREQUENCY", f"{6 + n_modes}", "*NODE FILE", "U", "*END STEP", ""]
+    lines += ["*STEP", "*FREQUENCY", f"{6 + n_modes}", "*NODE FILE, OUTPUT=3D", "U", "*END STEP", ""]
     write_text(path, "\n".join(lines))
 
 
