@@ -18,13 +18,14 @@ translation plus rotation x offset, for points below the plate such as the array
 """
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from .errors import ModelError
-from .fem.calculix import FrdModes, read_frd
-from .fem.export import deck_sections
+from .fem.calculix import CCX_TIMEOUT, FrdModes, read_frd, run_ccx
+from .fem.export import deck_sections, write_inp
 from .fem.modal import RIGID_SEPARATION, ModalModel, describe_modes, rigid_body_modes
 from .geometry import build_stage
 from .instruments import array_points, sensor_points
@@ -137,6 +138,17 @@ def calculix_modal_model(frd: FrdModes, design, mesh) -> ModalModel:
                       descriptions=_descriptions(mesh, shapes, design.layout.size / 2))
 
 
+def calculix_model(design, stage=None, n_modes: int = 20, timeout: float = CCX_TIMEOUT, keep_frd=None) -> ModalModel:
+    """Our design solved by CalculiX: the deck of fem.export.write_inp with n_modes flexible modes, run by
+    fem.calculix.run_ccx (keep_frd: where to keep its .frd), imported by calculix_modal_model."""
+    stage = build_stage(design) if stage is None else stage
+    with tempfile.TemporaryDirectory(prefix="stage-sim-deck-") as tmp:
+        deck = Path(tmp) / f"{design.name}.inp"
+        write_inp(deck, design, stage.shell_mesh, n_modes)
+        frd = run_ccx(deck, timeout, keep_frd)
+    return calculix_modal_model(frd, design, stage.shell_mesh)
+
+
 def _descriptions(mesh, shapes, half):
     """fem.modal.describe_modes on a shell mesh: base nodes, and the rib roots among them."""
     base = np.zeros(len(mesh.nodes), bool)
@@ -180,18 +192,22 @@ def read_modal_npz(path) -> ModalModel:
     for key, shape in expected.items():
         if key in data and data[key].shape != shape:
             raise ModelError(path, key, f"shape {data[key].shape}", f"shape {shape} (docs/modal_npz.md)")
-    for key in _SHAPE_KEYS:
-        if data[key].dtype.kind == "f" and not np.all(np.isfinite(data[key])):
-            raise ModelError(path, key, "non-finite values", "finite numbers")
+    for key in (*_SHAPE_KEYS, "rigid_frequencies_hz"):
+        if key in data and not (data[key].dtype.kind in "iuf" and np.all(np.isfinite(data[key]))):
+            raise ModelError(path, key, f"{data[key].dtype} values", "finite numbers")
+    if "descriptions" in data and data["descriptions"].dtype.kind != "U":
+        raise ModelError(path, "descriptions", str(data["descriptions"].dtype), "strings")
     if n == 0 or not (np.all(f > 0) and np.all(np.diff(f) >= 0)):
         raise ModelError(path, "frequencies_hz", f[:5].tolist(), "one or more positive frequencies, ascending")
-    if data["quads"].dtype.kind not in "iu" or quads.min() < 0 or quads.max() >= N:
+    if quads.dtype.kind not in "iu" or len(quads) == 0 or quads.min() < 0 or quads.max() >= N:
         raise ModelError(path, "quads", "node indices", f"integers in [0, {N - 1}] (rows of nodes)")
+    if data["part"].dtype.kind not in "iu":
+        raise ModelError(path, "part", str(data["part"].dtype), "integer part tags")
     b = data["base_quads"]
     if b.dtype.kind not in "iu" or len(b) == 0 or b.min() < 0 or b.max() >= len(quads):
         raise ModelError(path, "base_quads", "quad indices", f"integers in [0, {len(quads) - 1}] (rows of quads)")
     Mrr, mass = data["rigid_mass"], float(data["mass"])
-    if not (np.allclose(Mrr, Mrr.T, rtol=1e-9, atol=0) and np.all(np.linalg.eigvalsh(Mrr) > 0)
+    if not (np.abs(Mrr - Mrr.T).max() <= 1e-9 * np.abs(Mrr).max() and np.all(np.linalg.eigvalsh(Mrr) > 0)
             and np.isclose(Mrr[0, 0], mass, rtol=1e-9)):
         raise ModelError(path, "rigid_mass", Mrr.diagonal().tolist(),
                          "a symmetric positive definite 6 x 6 matrix with rigid_mass[0, 0] = mass")
