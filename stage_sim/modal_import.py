@@ -14,7 +14,8 @@ translation plus rotation x offset, for points below the plate such as the array
   rigid-body modes Psi span the exact rigid fields R, R = Psi C, so R^T M R = C^T C gives the total
   mass, the centre of mass and the rigid mass matrix about it. The flexible modes keep CalculiX's
   normalization (U^T M U = 1 with its mass matrix).
-* npz: docs/modal_npz.md (write_modal_npz writes our own ModalModel in it, read_modal_npz reads it back).
+* npz: docs/modal_npz.md (fem.export.write_modal_npz writes a ModalModel in it, read_modal_npz reads it
+  back).
 """
 from __future__ import annotations
 
@@ -25,13 +26,11 @@ import numpy as np
 
 from .errors import ModelError
 from .fem.calculix import CCX_TIMEOUT, FrdModes, read_frd, run_ccx
-from .fem.export import deck_sections, write_inp
+from .fem.export import NPZ_FORMAT, deck_sections, write_inp
 from .fem.modal import RIGID_SEPARATION, ModalModel, describe_modes, rigid_body_modes
 from .geometry import build_stage
 from .instruments import array_points, sensor_points
-from .io import write_npz
 
-NPZ_FORMAT = "stage-sim modal model 1"
 # Tolerances of the .frd import. CalculiX writes E12.5 numbers: 6 significant digits, so coordinates
 # up to 0.3 m carry up to 5e-7 m of rounding and mode values 5e-6 of their magnitude.
 GEOMETRY_TOL = 5e-6  # m: expanded nodes off their shell node's normal, or a brick thickness off the deck's
@@ -156,16 +155,6 @@ def _descriptions(mesh, shapes, half):
     roots = np.zeros_like(base)
     roots[np.delete(mesh.quads, mesh.base_quads, axis=0)] = True
     return describe_modes(mesh.nodes, base, roots & base, shapes, half)
-
-
-def write_modal_npz(path, model: ModalModel):
-    """The modal model as an npz of docs/modal_npz.md (written atomically); read_modal_npz reads it
-    back to an identical model."""
-    write_npz(path, format=np.array(NPZ_FORMAT), frequencies_hz=model.frequencies_hz, shapes=model.shapes,
-              nodes=model.nodes, quads=model.quads, part=model.part, base_quads=model.base_quads,
-              rigid_mass=model.rigid_mass, center_of_mass=model.center_of_mass, mass=np.array(model.mass),
-              rigid_frequencies_hz=model.rigid_frequencies_hz,
-              descriptions=np.array(model.descriptions, dtype=str))
 
 
 def read_modal_npz(path) -> ModalModel:

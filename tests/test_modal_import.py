@@ -9,8 +9,8 @@ import pytest
 
 from stage_sim.errors import ModelError
 from stage_sim.fem.calculix import CalculixError, read_frd, run_ccx
-from stage_sim.modal_import import (MASS_TOL, calculix_model, load_modal_source, read_modal_npz,
-                                    write_modal_npz)
+from stage_sim.fem.export import write_modal_npz
+from stage_sim.modal_import import MASS_TOL, calculix_model, load_modal_source, read_modal_npz
 
 N_MODES = 20  # the pipeline's modal model (pipeline.MIN_MODES) and the design's control.n_modes
 

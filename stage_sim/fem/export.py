@@ -1,4 +1,5 @@
-"""Export the FE model: VTU (ParaView: mesh, parts, thicknesses, mode shapes) and a CalculiX/Abaqus deck."""
+"""Export the FE model: VTU (ParaView: mesh, parts, thicknesses, mode shapes), a CalculiX/Abaqus deck and
+the modal npz (docs/modal_npz.md)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,11 +7,12 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ModelError
-from ..io import atomic_write, write_text
+from ..io import atomic_write, write_npz, write_text
 from ..geometry import BASE, DIAGONAL, MAGNET, RIB
 from .assembly import part_sections
 
 _SET_NAMES = {BASE: "BASE", MAGNET: "BASE_MAGNET", RIB: "RIB", DIAGONAL: "DIAGONAL"}
+NPZ_FORMAT = "stage-sim modal model 1"  # docs/modal_npz.md
 
 
 def equivalent_layer(A, B, D, I0):
@@ -97,12 +99,24 @@ def write_inp(path, design, mesh, n_modes):
     write_text(path, "\n".join(lines))
 
 
+def write_modal_npz(path, model):
+    """A ModalModel as the npz of docs/modal_npz.md (written atomically); modal_import.read_modal_npz
+    reads it back to an identical model."""
+    write_npz(path, format=np.array(NPZ_FORMAT), frequencies_hz=model.frequencies_hz, shapes=model.shapes,
+              nodes=model.nodes, quads=model.quads, part=model.part, base_quads=model.base_quads,
+              rigid_mass=model.rigid_mass, center_of_mass=model.center_of_mass, mass=np.array(model.mass),
+              rigid_frequencies_hz=model.rigid_frequencies_hz,
+              descriptions=np.array(model.descriptions, dtype=str))
+
+
 def export(path, design, stage, model, n_modes):
-    """Dispatch on the file suffix (.vtu, .inp); anything else is a ModelError naming the option."""
+    """Dispatch on the file suffix (.vtu, .inp, .npz); anything else is a ModelError naming the option."""
     suffix = Path(path).suffix.lower()
     if suffix == ".vtu":
         write_vtu(path, model, design)
     elif suffix == ".inp":
         write_inp(path, design, stage.shell_mesh, n_modes)
+    elif suffix == ".npz":
+        write_modal_npz(path, model)
     else:
-        raise ModelError("<command line>", "--export", str(path), "file must end in .vtu or .inp")
+        raise ModelError("<command line>", "--export", str(path), "file must end in .vtu, .inp or .npz")
