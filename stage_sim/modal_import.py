@@ -51,7 +51,8 @@ def frd_shell_modes(frd: FrdModes, design, mesh) -> np.ndarray:
                          "--export), expanded by CalculiX")
     if np.any(frd.element_types != 1):
         raise ModelError(frd.path, "element types", sorted(set(frd.element_types.tolist())),
-                         "8-node bricks (frd type 1, the expansion of S4 shells)")
+                         "8-node bricks (frd type 1): the S4 shells as CalculiX expands them, written with "
+                         "*NODE FILE, OUTPUT=3D (the deck of stage-sim modes --export)")
     conn = np.stack(frd.connectivity)[np.argsort(frd.element_ids)]  # (E, 8): element k+1 <-> quads[k]
     idx = np.searchsorted(frd.node_ids, conn)
     if np.any(idx >= len(frd.node_ids)) or np.any(frd.node_ids[np.minimum(idx, len(frd.node_ids) - 1)] != conn):
@@ -208,18 +209,26 @@ def read_modal_npz(path) -> ModalModel:
                       part=data["part"], base_quads=b, descriptions=descriptions)
 
 
+def check_modes_path(path, option="--modes") -> Path:
+    """The path of a modal model file, checked before any work: an existing .frd or .npz, else
+    ModelError naming the command-line option."""
+    path = Path(path)
+    if path.suffix.lower() not in (".frd", ".npz"):
+        raise ModelError("<command line>", option, str(path),
+                         "a CalculiX .frd of the exported deck or a modal .npz (docs/modal_npz.md)")
+    if not path.is_file():
+        raise ModelError("<command line>", option, str(path), "an existing file")
+    return path
+
+
 def load_modal_source(path, design, stage=None) -> ModalModel:
     """The modal model in `path` for `design`: a CalculiX .frd of the design's exported deck or a
     modal npz (docs/modal_npz.md), by suffix. Checked against the design before any analysis: at least
     design.control.n_modes flexible modes, the total mass within MASS_TOL of the design's, the arrays
     and the sensors on the model's base; ModelError naming the file otherwise."""
-    path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix not in (".frd", ".npz"):
-        raise ModelError("<command line>", "--modes", str(path),
-                         "a CalculiX .frd of the exported deck or a modal .npz (docs/modal_npz.md)")
+    path = check_modes_path(path)
     stage = build_stage(design) if stage is None else stage
-    model = (calculix_modal_model(read_frd(path), design, stage.shell_mesh) if suffix == ".frd"
+    model = (calculix_modal_model(read_frd(path), design, stage.shell_mesh) if path.suffix.lower() == ".frd"
              else read_modal_npz(path))
     need = design.control.n_modes
     if model.n_modes < need:

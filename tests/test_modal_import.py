@@ -188,9 +188,10 @@ def test_npz_and_source_checks(tmp_path, proposed_modes, proposed_design, propos
         with pytest.raises(ModelError) as err:
             (reader or (lambda p: load_modal_source(p, proposed_design, proposed_stage)))(path)
         assert err.value.file == str(path) and err.value.key == key, (path.name, str(err.value))
-    with pytest.raises(ModelError) as err:
-        load_modal_source(tmp_path / "modes.csv", proposed_design, proposed_stage)
-    assert err.value.key == "--modes"
+    for name in ("modes.csv", "absent.frd"):
+        with pytest.raises(ModelError) as err:
+            load_modal_source(tmp_path / name, proposed_design, proposed_stage)
+        assert err.value.key == "--modes" and name in str(err.value)
 
 
 def test_ccx_missing_or_failing_is_a_clear_error(tmp_path, monkeypatch):
