@@ -55,7 +55,7 @@ def cmd_modes(args):
 
     design = load_design(args.design)
     for path in args.export or []:
-        _check_output(path, (".vtu", ".inp"), "--export")
+        _check_output(path, (".vtu", ".inp", ".npz"), "--export")
     for option, path, suffixes in (("--stl", args.stl, (".stl",)), ("--plot", args.plot, (".png",))):
         if path:
             _check_output(path, suffixes, option)
@@ -111,11 +111,17 @@ def cmd_loops(args):
     from .config import load_design, load_hardware
     from .control.decoupling import channel_names
     from .control.loops import export_loops, loop_gains
+    from .geometry import build_stage
+    from .modal_import import check_modes_path, load_modal_source
     from .pipeline import evaluate
     from .present import loops_text
 
     hardware = _load_hardware(args)
     designs = [load_design(path) for path in args.design]  # every file validated before any work
+    if args.modes:
+        check_modes_path(args.modes)
+        if len(designs) != 1:
+            raise ModelError("<command line>", "--modes", args.modes, "goes with exactly one DESIGN (its modes)")
     for option, path, suffixes in (("--export", args.export, (".npz",)), ("--plot", args.plot, (".png",))):
         if path:
             _check_output(path, suffixes, option)
@@ -125,7 +131,12 @@ def cmd_loops(args):
             raise ModelError("<command line>", "--channels", ch, f"one of {sorted(known)}")
     results, curves = [], []
     for design in designs:
-        ev = evaluate(design, hardware, progress=_progress)
+        stage = build_stage(design) if args.modes else None
+        model = load_modal_source(args.modes, design, stage) if args.modes else None
+        if model is not None:
+            _progress(f"[loops] {design.name}: {model.n_modes} flexible modes from {args.modes} "
+                      f"(f1 = {model.frequencies_hz[0]:.1f} Hz)")
+        ev = evaluate(design, hardware, progress=_progress, model=model, stage=stage)
         results.append(ev.table)
         omega, L, _, _ = loop_gains(ev.blocks)
         curves.append((design.name, omega, L, ev.table["channels"]))
@@ -445,8 +456,9 @@ def build_parser():
                    help="flexible modes to compute (default 20)")
     m.add_argument("--show", type=int, default=10, metavar="N", help="modes to print (default 10)")
     m.add_argument("--export", action="append", metavar="FILE",
-                   help="write FILE.vtu (mesh + mode shapes for ParaView) or FILE.inp (CalculiX/Abaqus "
-                        "deck with a *FREQUENCY step); may be repeated")
+                   help="write FILE.vtu (mesh + mode shapes for ParaView), FILE.inp (CalculiX/Abaqus "
+                        "deck with a *FREQUENCY step; `ccx -i FILE` writes FILE.frd for loops --modes) or "
+                        "FILE.npz (the modal model, docs/modal_npz.md); may be repeated")
     m.add_argument("--stl", metavar="FILE", help="write the watertight solid (aluminium + magnets) as STL")
     m.add_argument("--plot", metavar="PNG", help="plot the first four mode shapes")
     m.add_argument("--no-cache", action="store_true", help="recompute even if a cached result exists")
@@ -464,6 +476,9 @@ def build_parser():
     lp.add_argument("--plot", metavar="PNG", help="Bode plots of the loop gains (paper Fig. 5 style)")
     lp.add_argument("--channels", nargs="+", default=["y", "z"], metavar="CH",
                     help="channels to plot (default: y z; x y z theta_x theta_y theta_z q1)")
+    lp.add_argument("--modes", metavar="FILE", help="use these modes instead of our FE's: a CalculiX .frd of the "
+                    "deck `stage-sim modes DESIGN --export FILE.inp` writes, or a modal .npz (docs/modal_npz.md); "
+                    "one DESIGN only")
     lp.add_argument("--export", metavar="NPZ", help="write every channel's plant and controller state space "
                     "(discrete, with the sample time) for python-control / MATLAB; one file per design")
     _json_option(lp)
