@@ -1,5 +1,6 @@
 """Imported modal models: CalculiX (ccx, an independent FE code) through the .frd of our exported deck,
 and the modal npz. One ccx run of the default design, shared by the module (~11 s on one core)."""
+import json
 import shutil
 import time
 from pathlib import Path
@@ -205,3 +206,21 @@ def test_ccx_missing_or_failing_is_a_clear_error(tmp_path, monkeypatch):
     with pytest.raises(CalculixError, match=r"CalculiX failed on .*exit status 201.*ERROR reading \*CLOAD"):
         run_ccx(deck, timeout=60)
     assert not Path(tmp_path / "bad.frd").exists()
+
+
+def test_loops_cli_with_modes_file(ccx_frd, tmp_path, capsys):
+    """`stage-sim loops DESIGN --modes FILE.frd` runs on CalculiX's modes (its q1 bandwidth within 2 % of
+    ours); a file of another kind, or two designs with one modes file, is bad input (exit status 2)."""
+    from stage_sim.cli import main
+
+    design = str(Path(__file__).resolve().parents[1] / "models" / "stage_proposed.toml")
+    assert main(["loops", design, "--modes", str(ccx_frd), "--json"]) == 0
+    theirs = {r["channel"]: r["bandwidth_hz"] for r in json.loads(capsys.readouterr().out)[0]["channels"]}
+    assert main(["loops", design, "--json"]) == 0
+    ours = {r["channel"]: r["bandwidth_hz"] for r in json.loads(capsys.readouterr().out)[0]["channels"]}
+    assert theirs["q1"] == pytest.approx(ours["q1"], rel=0.02)
+    bad = tmp_path / "modes.csv"
+    bad.write_text("1,2\n")
+    assert main(["loops", design, "--modes", str(bad)]) == 2
+    assert main(["loops", design, design, "--modes", str(ccx_frd)]) == 2
+    assert "--modes" in capsys.readouterr().err
