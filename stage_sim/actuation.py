@@ -32,7 +32,7 @@ from .forcemap import build_force_map, force_map_spec
 from .instruments import array_names, thrust_axes
 from .magnetics import build_motor, commutate, peak_current
 
-MAP_MARGIN = 0.5e-3  # m: the map reaches this far beyond the transverse travel of the winding's legs
+V_STEP = 1.25e-3  # m, largest transverse grid step of the force map
 MAPS_IN_MEMORY = 16  # force maps kept in memory (each ~4 MB): one per magnet and winding geometry in use
 
 
@@ -51,12 +51,12 @@ def array_frames(design) -> np.ndarray:
 
 def map_spec(design, hardware, motor=None):
     """The ForceMapSpec of the design's corner actuator: u over +-15 mm (the +-9.5 mm travel and
-    beyond), v over the legs' transverse travel (active length - array width) / 2 + MAP_MARGIN (at
-    least +-5 mm), gaps 0.3-5 mm."""
+    beyond), v over the legs' transverse travel (active length - array width) / 2 (at least +-5 mm; beyond
+    it a leg end lies under the array and the array overhangs the winding), gaps 0.3-5 mm; grid steps
+    0.45 mm (u), <= 1.25 mm (v), 0.25 mm (gap)."""
     motor = build_motor(design, hardware) if motor is None else motor
-    across = (hardware.coils.active_length - design.magnets.width) / 2 + MAP_MARGIN
-    v_range = max(5e-3, math.ceil(across / 1e-3) * 1e-3)
-    return force_map_spec(motor, design, hardware, v_range=v_range, v_count=2 * round(v_range / 1.25e-3) + 1)
+    v_range = max(5e-3, (hardware.coils.active_length - design.magnets.width) / 2)
+    return force_map_spec(motor, design, hardware, v_range=v_range, v_count=2 * math.ceil(v_range / V_STEP) + 1)
 
 
 @functools.lru_cache(maxsize=MAPS_IN_MEMORY)

@@ -125,9 +125,10 @@ def peaks(force_map):
 # tests
 # ----------------------------------------------------------------------------------------------
 def test_map_vs_magpylib(force_map, proposed_design, hardware, motor):
-    """Seeded random points between the grid points (u 7 within the +-9.5 mm travel, 3 out to +-15 mm;
-    v +-5 mm; gaps 0.5-3 mm): every phase and component within 1 % of its peak over the map (measured
-    <= 0.032 %, in Tz; against a finer reference at 40 such points, gaps 0.3-5 mm, <= 0.044 %)."""
+    """Seeded random points between the grid points of the production map (u 7 within the +-9.5 mm
+    travel, 3 out to +-15 mm; v over the map's +-10.1 mm; gaps 0.5-3 mm): every phase and component
+    within 1 % of its peak over the map (measured at 16 other such points, 4 at |v| > 8.5 mm: <= 0.12 %,
+    in Tz)."""
     spec, rng = force_map.spec, np.random.default_rng(20)
     u = np.concatenate((off_grid(rng, spec.u_grid, 7, -9.5e-3, 9.5e-3),
                         np.array([-1, 1, 1]) * off_grid(rng, spec.u_grid, 3, 9.5e-3, 15e-3)))
