@@ -9,16 +9,29 @@ The bandwidth is the loop's 0 dB crossover near w_bw (frequency.bandwidth). Sens
 frequency.frequency_grid (densified at every resonance), including sampling, the computation delay and the
 sensor and current-loop bandwidths; stability is checked from the SISO closed-loop eigenvalues (a peak
 bound alone does not imply stability).
+
+MIMO-aware tuning (`tune_mimo`): each SISO bound alone leaves the MIMO sensitivity peak
+max_w sigma_max((I + G(e^{jwT}) diag C)^{-1}) well above it (3.4 against 2.0 on the shipped designs: the
+cross-coupling of the decoupled plant G that the SISO channels leave out). Starting from eq. (8), the
+channels that carry the peak (its largest input and output singular vectors) are re-tuned to a
+tighter SISO bound, step by step, until the MIMO peak of the nominal loop, or a chosen percentile of it
+over a set of as-built plants (stage_sim.robust), meets the design's bound; an unstable variant counts
+as an infinite peak.
 """
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
 from ..errors import ModelError
 from .frequency import bandwidth, frequency_grid
-from .siso import PID, discrete_state_space, unit_gain_response
+from .siso import PID, digital_response, discrete_state_space, unit_gain_response
 
 GAIN_FACTORS = np.geomspace(0.4, 1.6, 25)
+BOUND_STEP = 0.96  # factor on a channel's SISO bound per MIMO-aware step
+MIN_BOUND = 1.1  # lowest SISO bound the MIMO-aware tuning tries (the design-file floor of max_sensitivity)
+INVOLVED = 0.3  # a channel carries the MIMO peak if its singular-vector entry is >= this share of the largest
 
 
 def siso_closed_loop_radius(plant_ss, pid, dt):
@@ -87,3 +100,70 @@ def tune_all(blocks, ms_max):
         pids.append(pid)
         reports.append(rep)
     return pids, reports
+
+
+def sensitivity_peak(G, C) -> dict:
+    """MIMO sensitivity S = (I + G diag C)^{-1} on a grid: G (F, n_c, n_c) decoupled plant, C (F, n_c)
+    controller responses. Returns the peak of sigma_max(S) ("peak"), its grid index ("index"), the
+    sigma_max curve ("sigma", (F,)) and the output and input singular vectors at the peak ("u", "v")."""
+    n = G.shape[1]
+    S = np.linalg.inv(np.eye(n) + G * C[:, None, :])
+    U, s, Vh = np.linalg.svd(S)
+    i = int(np.argmax(s[:, 0]))
+    return {"peak": float(s[i, 0]), "index": i, "sigma": s[:, 0], "u": U[i, :, 0], "v": Vh[i, 0].conj()}
+
+
+def closed_loop_radius(blocks, pids) -> float:
+    """Spectral radius of the MIMO closed loop of `blocks` with the controllers `pids`."""
+    return float(np.abs(np.linalg.eigvals(_with(blocks, pids).closed_loop_matrix())).max())
+
+
+def _with(blocks, pids):
+    return dataclasses.replace(blocks, controllers=tuple(pids))
+
+
+def tune_mimo(blocks, ms_max, variants=(), percentile=100.0):
+    """Tune the channels of `blocks` so that the MIMO sensitivity peak is <= ms_max on the nominal
+    plant (variants empty), or at `percentile` (nearest rank, unstable = infinite) over `variants`
+    (LoopBlocks of as-built plants under the same T_y, T_u). Returns (pids, reports, summary); the
+    summary has the SISO bound used per channel, the achieved peak and the steps taken. ModelError
+    naming the design's control.max_sensitivity if a channel would need a bound below MIN_BOUND."""
+    cases = list(variants) or [blocks]
+    grids = [frequency_grid(b) for b in cases]
+    plants = [b.frequency_response(w) for b, w in zip(cases, grids)]
+    omega = frequency_grid(blocks)
+    pids, reports = tune_all(blocks, ms_max)
+    bounds = [ms_max] * blocks.n_c
+    steps = 0
+    while True:
+        evals = []
+        for b, w, G in zip(cases, grids, plants):
+            C = np.stack([digital_response(c, w, b.dt) for c in pids], axis=1)
+            e = sensitivity_peak(G, C)
+            stable = closed_loop_radius(b, pids) < 1.0
+            evals.append({**e, "stable": stable, "value": e["peak"] if stable else np.inf})
+        values = np.array([e["value"] for e in evals])
+        rank = min(len(values) - 1, int(np.ceil(percentile / 100.0 * len(values))) - 1)
+        order = np.argsort(values, kind="stable")
+        at = evals[order[max(rank, 0)]]
+        if at["value"] <= ms_max:
+            break
+        weight = np.maximum(np.abs(at["u"]), np.abs(at["v"]))
+        involved = np.flatnonzero(weight >= INVOLVED * weight.max())
+        for k in involved:
+            bounds[k] *= BOUND_STEP
+            if bounds[k] < MIN_BOUND:
+                raise ModelError(blocks.design.path, "control.max_sensitivity", ms_max,
+                                 f"the MIMO sensitivity peak stays above it (at the {percentile:g}th percentile: "
+                                 f"{at['value']:.3g}) until channel {blocks.channels[k]} would need a SISO "
+                                 f"bound below {MIN_BOUND}")
+            pid, rep = tune_channel(blocks, k, bounds[k], omega)
+            if pid is None:
+                raise ModelError(blocks.design.path, f"control.max_sensitivity (channel {blocks.channels[k]})",
+                                 bounds[k], rep["reason"])
+            pids[k], reports[k] = pid, rep
+        steps += 1
+    summary = {"percentile": percentile, "variants": len(variants), "mimo_ms": float(at["value"]), "steps": steps,
+               "siso_bounds": dict(zip(blocks.channels, bounds)),
+               "unstable_variants": int(sum(not e["stable"] for e in evals))}
+    return pids, reports, summary

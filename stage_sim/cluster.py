@@ -1,0 +1,83 @@
+"""Scale-out on Dask (dask.distributed): a LocalCluster on this machine by default, or an existing
+cluster by its scheduler address; Monte Carlo samples (and sweep and co-design points) are mapped
+through it.
+
+    with dask_client(scheduler=None, workers=2, say=print) as client:   # prints the dashboard link
+        results = map_ordered(fn, items, client, shared=(context,), say=print, label="samples")
+
+The LocalCluster runs one single-threaded worker process per core, each with one BLAS thread
+(distributed.nanny.pre-spawn-environ: OMP/MKL/OPENBLAS_NUM_THREADS = 1, set before the worker starts,
+where it must be: two processes with two BLAS threads each on two cores ran the FE solves 3x slower,
+see io.process_pool). Workers of an existing cluster need stage-sim installed (the same version) and
+import `fn` by name. Results come back in the order of `items`, so a seeded run gives the same list
+as the serial map (client=None).
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+
+ONE_BLAS_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+
+
+@contextlib.contextmanager
+def dask_client(scheduler: str | None = None, workers: int | None = None, say=None):
+    """A dask.distributed Client: connected to `scheduler` (address, e.g. tcp://10.0.0.5:8786) or to a new
+    LocalCluster of `workers` processes (default: one per core); prints the dashboard link. Closed
+    (and the local cluster shut down) on exit."""
+    import dask
+    from dask.distributed import Client, LocalCluster
+
+    from .errors import ModelError
+
+    say = say or print
+    if workers is not None and workers < 1:
+        raise ModelError("<command line>", "--workers", workers, "at least 1")
+    cluster = None
+    if scheduler:
+        try:
+            client = Client(scheduler, timeout="10s")
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise ModelError("<command line>", "--scheduler", scheduler,
+                             f"a reachable Dask scheduler address, e.g. tcp://HOST:8786 ({exc})") from None
+    else:
+        with dask.config.set({"distributed.nanny.pre-spawn-environ": ONE_BLAS_THREAD}):
+            cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
+                                   dashboard_address=":0")
+        client = Client(cluster)
+    try:
+        n = len(client.scheduler_info().get("workers", {}))
+        say(f"[dask] {n} workers at {client.scheduler.address}; dashboard {client.dashboard_link}")
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def map_ordered(fn, items, client=None, shared=(), say=None, label="tasks") -> list:
+    """[fn(*shared, item) for item in items], on the Dask `client` (shared objects sent once to every
+    worker) or serially (client=None); progress lines about every 5 %."""
+    items = list(items)
+    say = say or (lambda msg: None)
+    n, start = len(items), time.monotonic()
+    every = max(1, n // 20)
+
+    def progress(done):
+        if done % every == 0 or done == n:
+            say(f"[{label}] {done}/{n} done, {time.monotonic() - start:.0f} s")
+
+    if client is None:
+        out = []
+        for item in items:
+            out.append(fn(*shared, item))
+            progress(len(out))
+        return out
+    from dask.distributed import as_completed
+
+    handles = [client.scatter(s, broadcast=True) for s in shared]
+    futures = [client.submit(fn, *handles, item, pure=False) for item in items]
+    for done, _ in enumerate(as_completed(futures), start=1):
+        progress(done)
+    return client.gather(futures)

@@ -1,0 +1,342 @@
+"""Robustness of a tuned design on as-built stages: Monte Carlo over the tolerances (issue 13).
+
+A sample (tolerances.draw) perturbs the TRUE plant only; the controllers, the decoupling T_y, T_u and
+the commutation stay those of the nominal design:
+* sensors: the measured point moves, the measuring direction turns, the reading scales
+  (plant rows S_eta, C_raw and the sensor-filter input scale by the gain);
+* arrays: the force point moves in the plane, the thrust and vertical force directions turn with the
+  array, and both force channels of an array scale by remanence x K(g0 + dg) / K(g0)
+  (magnetics.Motor.force_constant, K ~ exp(-k g)); the FE mesh keeps the nominal footprints (a
+  0.1 mm shift of the magnet mass is neglected);
+* structure: the section parameters change (the FE is re-solved on the changed shell mesh), each array's
+  magnet layer density scales by its mass factor (consistent mass of that array's elements), and a
+  payload adds rigid offset point masses m w_j T_j^T T_j to the base nodes under it, T_j = [I, -[d_j]x]
+  with d_j the vertical offset of the payload's centre of mass from node j, so the rigid mass matrix
+  changes exactly as the parallel-axis theorem says.
+Per sample: the spectral radius of the MIMO closed loop (stable < 1), the MIMO sensitivity peak
+max_w sigma_max(S) (control.tuning.sensitivity_peak), each channel's SISO Ms and bandwidth (the
+figures of control.loops.loop_table, from one loop_gains call), and, on a common grid, |G_kk| and sigma_max(S) for the Bode envelopes.
+Samples run through stage_sim.cluster (Dask) or serially with the same result, bit for bit: each one is
+drawn from (seed, index) and evaluated with one BLAS thread.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.linalg import block_diag
+from scipy.spatial.transform import Rotation
+from scipy.stats import beta
+
+from .cluster import map_ordered
+from .control.frequency import bandwidth, margins
+from .control.loops import LoopBlocks, loop_gains
+from .control.siso import digital_response
+from .control.tuning import closed_loop_radius, sensitivity_peak, tune_mimo
+from .errors import ModelError
+from .fem.assembly import assemble, part_sections
+from .fem.modal import modal_from_matrices
+from .fem.shell import stack_sections
+from .geometry import MAGNET
+from .instruments import footprints, force_directions
+from .io import output_set
+from .magnetics import build_motor
+from .pipeline import MIN_MODES, evaluate
+from .plant import build_plant, discretize
+from .tolerances import Perturbation, Tolerances, draw, dump_perturbation
+
+ENVELOPE_POINTS = 600  # log grid of the Bode envelopes, 1 Hz to Nyquist
+
+
+# ----------------------------------------------------------------------------------------------
+# the as-built stage
+# ----------------------------------------------------------------------------------------------
+def centroid_weights(xy, point, file):
+    """Weights w (n,) >= 0 with sum w = 1 and sum w xy = point (2,): uniform, corrected by the least
+    norm change (pseudo-inverse); ModelError(file, "payload.footprint", ...) if no such weights exist."""
+    A = np.vstack([np.ones(len(xy)), xy.T])
+    b = np.array([1.0, *point])
+    w0 = np.full(len(xy), 1.0 / max(len(xy), 1))
+    w = w0 + np.linalg.pinv(A) @ (b - A @ w0) if len(xy) else w0
+    if not len(xy) or np.abs(A @ w - b).max() > 1e-9 * (1 + np.abs(b).max()) or w.min() < 0:
+        raise ModelError(file, "payload.footprint", len(xy),
+                         f"the base nodes under the payload at {list(point)} m cannot carry it with its centre of "
+                         "mass in place: enlarge the footprint (or put a footprint-0 payload exactly over a node)")
+    return w
+
+
+def payload_nodes(mesh, payload, file):
+    """(node indices, weights) of the base nodes that carry the payload (within its footprint, 1 nm slack)."""
+    base = np.flatnonzero(mesh.base_nodes)
+    xy = np.asarray(payload.position[:2], float)
+    nodes = base[np.all(np.abs(mesh.nodes[base, :2] - xy) <= payload.footprint / 2 + 1e-9, axis=1)]
+    return nodes, centroid_weights(mesh.nodes[nodes, :2], xy, file)
+
+
+def payload_mass(mesh, payload, file) -> sp.csc_matrix:
+    """(6N, 6N) mass matrix of a payload carried by the base nodes within its footprint (module doc)."""
+    p = np.asarray(payload.position, float)
+    nodes, w = payload_nodes(mesh, payload, file)
+    rows, cols, vals = [], [], []
+    for j, wj in zip(nodes, w):
+        dz = p[2] - mesh.nodes[j, 2]
+        T = np.hstack([np.eye(3), -np.array([[0.0, -dz, 0.0], [dz, 0.0, 0.0], [0.0, 0.0, 0.0]])])
+        block = payload.mass * wj * T.T @ T
+        dofs = 6 * j + np.arange(6)
+        rows.append(np.repeat(dofs, 6))
+        cols.append(np.tile(dofs, 6))
+        vals.append(block.ravel())
+    n = 6 * len(mesh.nodes)
+    return sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+
+
+def magnet_sections(design, mesh, mass_factors):
+    """Per-element sections (fem.shell.Sections) with each array's magnet density scaled by its factor."""
+    table = part_sections(design, mesh)
+    per_element = [table[p] for p in mesh.part]
+    centres = mesh.nodes[mesh.quads].mean(axis=1)[:, :2]
+    mg = design.magnet_material
+    for (lo, hi), factor in zip(footprints(design), mass_factors):
+        scaled = dataclasses.replace(design, magnet_material=dataclasses.replace(mg, density=mg.density * factor))
+        section = part_sections(scaled, mesh)[MAGNET]
+        inside = (mesh.part == MAGNET) & np.all((centres > lo) & (centres < hi), axis=1)
+        for e in np.flatnonzero(inside):
+            per_element[e] = section
+    return stack_sections(per_element)
+
+
+def as_built_model(design, perturbation: Perturbation, nominal_model, file="<memory>"):
+    """The free-free modal model of the as-built structure (the nominal one if the sample does not change
+    the structure); `file` names the tolerance file in payload errors."""
+    if not perturbation.changes_structure:
+        return nominal_model
+    g = design.geometry
+    changed = design.with_geometry(dataclasses.replace(
+        g, **{n: getattr(g, n) + dv for n, dv in perturbation.sections.changes().items()}))
+    mesh = changed.layout.shell_mesh(changed)
+    K, M = assemble(mesh.nodes, mesh.quads, magnet_sections(changed, mesh, [a.magnet_mass for a in perturbation.arrays]))
+    if perturbation.payload is not None:
+        M = M + payload_mass(mesh, perturbation.payload, file)
+    return modal_from_matrices(K, M, mesh.nodes, mesh.quads, mesh.part, max(design.control.n_modes, MIN_MODES),
+                               mesh.base_quads, changed.layout.size / 2)
+
+
+def as_built_instruments(design, perturbation: Perturbation):
+    """The design with its sensors moved and turned and its arrays moved (the plant's geometry)."""
+    sensors = tuple(dataclasses.replace(
+        s, position=tuple(np.add(s.position, e.offset)),
+        direction=tuple(Rotation.from_rotvec(e.rotation).apply(np.asarray(s.direction, float))))
+        for s, e in zip(design.sensors, perturbation.sensors))
+    arrays = tuple(dataclasses.replace(a, center=tuple(np.add(a.center, e.offset)))
+                   for a, e in zip(design.arrays, perturbation.arrays))
+    return dataclasses.replace(design, sensors=sensors, arrays=arrays)
+
+
+def force_gains(design, hardware, perturbation: Perturbation) -> np.ndarray:
+    """(F,) true / nominal force per force channel: remanence factor x K(g0 + dg) / K(g0)."""
+    motor = build_motor(design, hardware)
+    g0 = motor.nominal_gap
+    per_array = [e.remanence * motor.force_constant(g0 + e.gap) / motor.force_constant(g0) for e in perturbation.arrays]
+    return np.repeat(per_array, 2)
+
+
+def as_built_plant(design, hardware, model, perturbation: Perturbation):
+    """plant.ModalPlant of the as-built stage (module doc) on the as-built modal model."""
+    plant = build_plant(model, as_built_instruments(design, perturbation), hardware)
+    ne, n_arr = plant.n_eta, len(design.arrays)
+    Phi_P = plant.C_arrays[:3 * n_arr, :ne]  # array-point displacements per modal coordinate
+    R = block_diag(*[Rotation.from_rotvec(e.rotation).as_matrix() for e in perturbation.arrays])
+    B_eta = Phi_P.T @ (R @ force_directions(design)) * force_gains(design, hardware, perturbation)
+    Minv = np.eye(ne)
+    Minv[:6, :6] = np.linalg.inv(plant.rigid_mass)
+    B = plant.B.copy()
+    B[ne:2 * ne] = Minv @ B_eta
+    gain = np.array([e.gain for e in perturbation.sensors])[:, None]
+    A = plant.A.copy()
+    A[2 * ne:, :ne] *= gain
+    return dataclasses.replace(plant, A=A, B=B, B_eta=B_eta, S_eta=gain * plant.S_eta, C_raw=gain * plant.C_raw)
+
+
+def as_built_blocks(blocks: LoopBlocks, model, perturbation: Perturbation, file="<memory>") -> LoopBlocks:
+    """`blocks` (nominal T_y, T_u, controllers, actuator) around the as-built plant of `perturbation`."""
+    true_model = as_built_model(blocks.design, perturbation, model, file)
+    plant = as_built_plant(blocks.design, blocks.hardware, true_model, perturbation)
+    return dataclasses.replace(blocks, plant=discretize(plant, blocks.dt))
+
+
+# ----------------------------------------------------------------------------------------------
+# one sample's figures
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Context:
+    """What every sample needs (sent once to each worker)."""
+
+    blocks: LoopBlocks  # nominal, tuned
+    model: object  # nominal modal model
+    tolerances: Tolerances
+    seed: int
+    omega: np.ndarray  # common grid of the Bode envelopes (rad/s)
+
+
+def envelope_grid(blocks) -> np.ndarray:
+    return np.geomspace(2 * np.pi * 1.0, 0.999 * np.pi / blocks.dt, ENVELOPE_POINTS)
+
+
+def loop_figures(blocks, omega) -> dict:
+    """Stability, MIMO peak, per-channel Ms and bandwidth (on the loop's own grid, densified at its
+    resonances, as control.loops.loop_table), and the envelope curves on the common grid `omega`."""
+    grid, L, G, C = loop_gains(blocks)
+    rho = closed_loop_radius(blocks, blocks.controllers)
+    peak = sensitivity_peak(G, C)["peak"]
+    channels = {name: {"ms": margins(grid, L[:, k])["ms"],
+                       "bandwidth_hz": bandwidth(grid, L[:, k], c.omega_bw) / (2 * np.pi)}
+                for k, (name, c) in enumerate(zip(blocks.channels, blocks.controllers))}
+    G = blocks.frequency_response(omega)
+    C = np.stack([digital_response(c, omega, blocks.dt) for c in blocks.controllers], axis=1)
+    return {"stable": rho < 1.0, "spectral_radius": rho, "mimo_ms": peak if rho < 1.0 else np.inf,
+            "channels": channels, "plant_gain": np.abs(np.einsum("fkk->kf", G)),
+            "sigma": sensitivity_peak(G, C)["sigma"]}
+
+
+def one_blas_thread():
+    """Context: one BLAS thread, so a sample gives the same floats in any process (serial or a worker)."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1)
+
+
+def evaluate_sample(context: Context, index: int) -> dict:
+    """Figures of sample `index`."""
+    with one_blas_thread():
+        p = draw(context.tolerances, context.blocks.design, context.seed, index)
+        blocks = as_built_blocks(context.blocks, context.model, p, context.tolerances.path)
+        return {"index": index, **loop_figures(blocks, context.omega)}
+
+
+def replay(blocks, model, perturbation, omega=None) -> dict:
+    """Figures of one given sample (e.g. a worst-sample file) on the nominal loop `blocks`."""
+    with one_blas_thread():
+        true = as_built_blocks(blocks, model, perturbation)
+        return loop_figures(true, envelope_grid(blocks) if omega is None else omega)
+
+
+# ----------------------------------------------------------------------------------------------
+# the Monte Carlo
+# ----------------------------------------------------------------------------------------------
+def _stats(values) -> dict:
+    v = np.asarray(values, float)
+    return {"median": float(np.median(v)), "p5": float(np.percentile(v, 5)), "p95": float(np.percentile(v, 95)),
+            "min": float(v.min()), "max": float(v.max())}
+
+
+def instability_interval(unstable: int, n: int, level=0.95) -> tuple[float, float]:
+    """Clopper-Pearson interval of the probability of instability from `unstable` of `n` samples."""
+    a = (1 - level) / 2
+    lo = 0.0 if unstable == 0 else float(beta.ppf(a, unstable, n - unstable + 1))
+    hi = 1.0 if unstable == n else float(beta.ppf(1 - a, unstable + 1, n - unstable))
+    return lo, hi
+
+
+def summarize(nominal: dict, samples: list) -> dict:
+    """Distributions over the samples (the MIMO peak of an unstable sample is infinite)."""
+    n = len(samples)
+    unstable = sum(not s["stable"] for s in samples)
+    peaks = [s["mimo_ms"] for s in samples]
+    worst = max(samples, key=lambda s: (not s["stable"], s["spectral_radius"] if not s["stable"] else s["mimo_ms"]))
+    names = list(nominal["channels"])
+    return {
+        "samples": n, "unstable": unstable, "probability_unstable": unstable / n,
+        "probability_unstable_ci95": instability_interval(unstable, n),
+        "mimo_ms": _stats(peaks), "mimo_ms_stable": _stats([p for p in peaks if np.isfinite(p)] or [np.nan]),
+        "channels": {k: {"ms": _stats([s["channels"][k]["ms"] for s in samples]),
+                         "bandwidth_hz": _stats([s["channels"][k]["bandwidth_hz"] for s in samples])} for k in names},
+        "worst_index": worst["index"], "worst": {key: worst[key] for key in ("stable", "spectral_radius", "mimo_ms")},
+    }
+
+
+def _without_curves(figures: dict) -> dict:
+    return {k: v for k, v in figures.items() if k not in ("plant_gain", "sigma")}
+
+
+def run_robust(design, hardware, tolerances: Tolerances, samples: int, seed: int = 0, client=None, say=None,
+               tuning: str = "siso", percentile: float = 90.0, tune_samples: int = 40, model=None) -> dict:
+    """Monte Carlo of `samples` as-built stages of `design` (indices 0..samples-1 of `seed`).
+
+    tuning: "siso" (paper eq. 8, the pipeline's), "mimo" (control.tuning.tune_mimo on the nominal
+    plant) or "robust" (tune_mimo at `percentile` over `tune_samples` other samples of the same seed,
+    indices samples.., so the reported figures are on samples the tuning never saw). client: a
+    dask.distributed Client (stage_sim.cluster) or None (serial). Returns the summary (JSON-ready except
+    non-finite numbers, which present.json_text writes as null), with "curves" for the figures.
+    """
+    say = say or (lambda msg: None)
+    if samples < 1:
+        raise ModelError("<command line>", "--samples", samples, "at least 1")
+    if tuning not in ("siso", "mimo", "robust"):
+        raise ModelError("<command line>", "--tuning", tuning, "one of ['siso', 'mimo', 'robust']")
+    if not 0.0 < percentile <= 100.0:
+        raise ModelError("<command line>", "--percentile", percentile, "in (0, 100]")
+    tolerances.check_design(design)
+    if tolerances.payload is not None:  # the footprint must carry it: checked before the FE
+        payload_nodes(design.layout.shell_mesh(design), tolerances.payload, tolerances.path)
+    ev = evaluate(design, hardware, model=model, progress=say)
+    blocks, model = ev.blocks, ev.model
+    omega = envelope_grid(blocks)
+    context = Context(blocks, model, tolerances, seed, omega)
+    tuned = {}
+    if tuning != "siso":
+        variants = []
+        if tuning == "robust":
+            say(f"[robust] {tune_samples} tuning samples of {design.name} ...")
+            plants = map_ordered(sample_plant, range(samples, samples + tune_samples), client, (context,), say,
+                                 "tuning samples")
+            variants = [dataclasses.replace(blocks, plant=p) for p in plants]
+        say(f"[robust] {tuning} tuning of {design.name} ...")
+        pids, reports, tuned = tune_mimo(blocks, design.control.max_sensitivity, variants, percentile)
+        blocks = dataclasses.replace(blocks, controllers=tuple(pids), tuning=tuple(reports))
+        context = dataclasses.replace(context, blocks=blocks)
+    nominal = loop_figures(blocks, omega)
+    say(f"[robust] {samples} samples of {design.name} (seed {seed}) ...")
+    results = map_ordered(evaluate_sample, range(samples), client, (context,), say, "samples")
+    summary = summarize(nominal, results)
+    return {"design": design.name, "design_file": design.path, "tolerances_file": tolerances.path, "seed": seed,
+            "tuning": tuning, "tuning_summary": tuned, "nominal": _without_curves(nominal), **summary,
+            "per_sample": [_without_curves(r) for r in results],
+            "curves": {"omega": omega, "channels": list(blocks.channels), "nominal_plant_gain": nominal["plant_gain"],
+                       "nominal_sigma": nominal["sigma"], "plant_gain": np.stack([r["plant_gain"] for r in results]),
+                       "sigma": np.stack([r["sigma"] for r in results])},
+            "controllers": [{"channel": n, "kp": c.kp, "omega_bw": c.omega_bw}
+                            for n, c in zip(blocks.channels, blocks.controllers)]}
+
+
+def sample_plant(context: Context, index: int):
+    """The as-built DiscretePlant of sample `index` (for the robust tuning)."""
+    with one_blas_thread():
+        p = draw(context.tolerances, context.blocks.design, context.seed, index)
+        return as_built_blocks(context.blocks, context.model, p, context.tolerances.path).plant
+
+
+def write_robust(out_dir, result, design, tolerances) -> list:
+    """OUT/robust_<design>.json, _hist.png, _bode.png and _worst.toml (the worst sample, readable with
+    tolerances.load_perturbation); returns the written paths."""
+    from .present import json_text
+    from .viz.robust_figures import plot_envelope, plot_histograms
+
+    name = result["design"]
+    worst = draw(tolerances, design, result["seed"], result["worst_index"])
+    header = (f"Worst of {result['samples']} as-built samples of {design.path} (tolerances {tolerances.path}, "
+              f"seed {result['seed']}, index {result['worst_index']}, {result['tuning']} tuning):\n"
+              f"MIMO sensitivity peak {result['worst']['mimo_ms']:.4g}, spectral radius "
+              f"{result['worst']['spectral_radius']:.6f}. Replay: stage_sim.robust.replay(blocks, model, "
+              "stage_sim.tolerances.load_perturbation(this file, design)).")
+    files = [f"robust_{name}.json", f"robust_{name}_hist.png", f"robust_{name}_bode.png", f"robust_{name}_worst.toml"]
+    with output_set(out_dir) as tmp:
+        data = {k: v for k, v in result.items() if k != "curves"}
+        data["worst_file"] = files[3]
+        Path(tmp, files[0]).write_text(json_text(data))
+        plot_histograms(Path(tmp, files[1]), result)
+        plot_envelope(Path(tmp, files[2]), result)
+        Path(tmp, files[3]).write_text(dump_perturbation(worst, header))
+    return [str(Path(out_dir, f)) for f in files]

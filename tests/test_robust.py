@@ -1,0 +1,301 @@
+"""Tolerances, as-built plants, the Monte Carlo (serial and on Dask) and the MIMO-aware tuning.
+
+The as-built plant is checked against things it does not compute itself: rigid-body kinematics
+(u = t + theta x (p - c) at a sensor or array point), the parallel-axis theorem for a payload, the
+magnet volume times density for a magnet mass change, exp(-2 pi dg / period) for a gap change, and
+python-control's own feedback interconnection for the MIMO sensitivity peak. A coarse mesh (20 mm
+elements) keeps the FE solves under a second; nothing here depends on the mesh being converged.
+"""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from stage_sim.config import load_hardware
+from stage_sim.errors import ModelError
+from stage_sim.pipeline import modal_model
+from stage_sim.plant import build_plant
+from stage_sim.robust import (as_built_model, as_built_plant, payload_nodes, replay, run_robust, write_robust)
+from stage_sim.tolerances import (Payload, load_perturbation, load_tolerances, nominal_perturbation)
+
+ROUND_OFF = 1e-12  # relative: a product of a few well-conditioned factors, no solve in between
+
+
+@pytest.fixture(scope="module")
+def hardware():
+    return load_hardware()
+
+
+@pytest.fixture(scope="module")
+def coarse(proposed_design):
+    return proposed_design.with_mesh(element_size=0.02)
+
+
+@pytest.fixture(scope="module")
+def coarse_model(coarse):
+    return modal_model(coarse)
+
+
+def _write(tmp_path, text, name="tol.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+SHIPPED = load_tolerances()
+
+
+def _tolerance_text(**replace):
+    """The shipped file's text with some lines replaced ({'[sensors] gain': '-0.1'})."""
+    from stage_sim.paths import MODELS_DIR
+
+    lines, table = [], ""
+    for line in (MODELS_DIR / "tolerances.toml").read_text().splitlines():
+        if line.startswith("["):
+            table = line.strip("[]")
+        key = line.split("=")[0].strip()
+        new = replace.get(f"[{table}] {key}")
+        lines.append(f"{key} = {new}" if new is not None and "=" in line and not line.startswith("#") else line)
+    return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------------------------------
+# the tolerance file
+# ----------------------------------------------------------------------------------------------
+def test_shipped_tolerances_fit_both_designs(proposed_design, baseline_design):
+    for design in (proposed_design, baseline_design):
+        SHIPPED.check_design(design)
+    assert SHIPPED.payload is None and SHIPPED.sensors.gain == 0.01
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("[sensors] gain", "-0.1", "allowed range [0, 0.2]"),
+    ("[arrays] gap", "0.01", "allowed range [0, 0.0005] [m]"),
+    ("[sections] rib_width", "-1e-5", "a standard deviation: must be >= 0 m"),
+    ("[arrays] yaw", '"small"', "expected a number"),
+])
+def test_bad_tolerance_value_names_file_key_value_range(tmp_path, key, value, message):
+    path = _write(tmp_path, _tolerance_text(**{key: value}))
+    with pytest.raises(ModelError) as e:
+        load_tolerances(path)
+    text = str(e.value)
+    assert str(path) in text and key.split()[1] in text and message in text and len(text.splitlines()) == 1
+
+
+def test_unknown_key_and_section_too_coarse_for_the_design(tmp_path, proposed_design):
+    path = _write(tmp_path, _tolerance_text() + "[payload]\nmass = 0.2\nposition = [0.0, 0.0, 0.04]\nweight = 1\n")
+    with pytest.raises(ModelError, match=r"payload.weight.*unknown key"):
+        load_tolerances(path)
+    path = _write(tmp_path, _tolerance_text(**{"[sections] base_thickness": "1e-4"}))
+    with pytest.raises(ModelError, match=r"sections.base_thickness.*at most a tenth"):
+        load_tolerances(path).check_design(proposed_design)
+    path = _write(tmp_path, _tolerance_text() + "[payload]\nmass = 0.2\nposition = [0.2, 0.0, 0.04]\n")
+    with pytest.raises(ModelError, match=r"payload.position.*over the 0.3 m stage"):
+        load_tolerances(path).check_design(proposed_design)
+
+
+def test_payload_between_nodes_needs_a_footprint(coarse):
+    mesh = coarse.layout.shell_mesh(coarse)
+    with pytest.raises(ModelError, match=r"payload.footprint"):
+        payload_nodes(mesh, Payload(0.2, (0.0123, 0.0071, 0.04), 0.0), "tol.toml")
+    nodes, w = payload_nodes(mesh, Payload(0.2, (0.0123, 0.0071, 0.04), 0.05), "tol.toml")
+    assert w.sum() == pytest.approx(1.0, abs=1e-12) and w.min() >= 0
+    np.testing.assert_allclose(w @ mesh.nodes[nodes, :2], [0.0123, 0.0071], atol=1e-12)
+
+
+def test_samples_are_seeded_and_independent_of_order(proposed_design):
+    from stage_sim.tolerances import draw
+
+    a = [draw(SHIPPED, proposed_design, 7, i) for i in range(3)]
+    b = [draw(SHIPPED, proposed_design, 7, i) for i in (2, 1, 0)][::-1]
+    assert a == b and a[0] != a[1] and draw(SHIPPED, proposed_design, 8, 0) != a[0]
+    # tangential offsets: a bottom sensor stays on the bottom face, the side laser on its side face
+    by = {e.name: e for e in a[0].sensors}
+    assert by["z1"].offset[2] == 0.0 and by["x"].offset[0] == 0.0
+
+
+# ----------------------------------------------------------------------------------------------
+# the as-built plant
+# ----------------------------------------------------------------------------------------------
+def test_zero_tolerance_sample_is_the_nominal_plant_exactly(coarse, coarse_model, hardware):
+    p = nominal_perturbation(coarse)
+    assert not p.changes_structure and as_built_model(coarse, p, coarse_model) is coarse_model
+    ours, nominal = as_built_plant(coarse, hardware, coarse_model, p), build_plant(coarse_model, coarse, hardware)
+    for f in dataclasses.fields(nominal):
+        a, b = getattr(ours, f.name), getattr(nominal, f.name)
+        if isinstance(b, np.ndarray):
+            np.testing.assert_array_equal(a, b, err_msg=f.name)
+        else:
+            assert a == b, f.name
+
+
+def _errors(design, **changes):
+    """The nominal perturbation with every sensor's and array's error fields replaced."""
+    p = nominal_perturbation(design)
+    sensors = tuple(dataclasses.replace(e, **{k: v for k, v in changes.items() if hasattr(e, k)}) for e in p.sensors)
+    arrays = tuple(dataclasses.replace(e, **{k: v for k, v in changes.items() if hasattr(e, k)})
+                   for e in p.arrays)
+    return dataclasses.replace(p, sensors=sensors, arrays=arrays)
+
+
+def test_gain_errors_scale_the_decoupled_plant(coarse, coarse_model, hardware):
+    """All sensors 2 % hot: T_y G T_u scales by 1.02. All arrays 3 % stronger magnets and a 40 um wider
+    gap: every force by 1.03 exp(-2 pi 40e-6 / period) (the fundamental's gap law, computed here)."""
+    from stage_sim.control.loops import loop_blocks
+    from stage_sim.plant import discretize
+
+    blocks = loop_blocks(coarse, hardware, coarse_model, controllers=[None] * (6 + coarse.control.controlled_modes))
+    omega = 2 * np.pi * np.geomspace(1.0, 3000.0, 40)
+    G = blocks.frequency_response(omega)
+    dg = 40e-6
+    for p, factor in ((_errors(coarse, gain=1.02), 1.02),
+                      (_errors(coarse, remanence=1.03, gap=dg), 1.03 * np.exp(-2 * np.pi * dg / hardware.halbach.period))):
+        plant = discretize(as_built_plant(coarse, hardware, coarse_model, p), blocks.dt)
+        Gp = dataclasses.replace(blocks, plant=plant).frequency_response(omega)
+        np.testing.assert_allclose(Gp, factor * G, rtol=1e-9, atol=1e-9 * np.abs(G).max())
+
+
+def _rotate(r, v):
+    """Rodrigues' formula (written out here, independent of scipy's Rotation used by the code)."""
+    r, v = np.asarray(r, float), np.asarray(v, float)
+    a = np.linalg.norm(r)
+    k = r / a
+    return v * np.cos(a) + np.cross(k, v) * np.sin(a) + k * (k @ v) * (1 - np.cos(a))
+
+
+def test_moved_and_tilted_instruments_follow_rigid_body_kinematics(coarse, coarse_model, hardware):
+    """A sensor reads d'.(t + theta x (p' - c)): rigid columns [d', (p' - c) x d']; an array's force f'
+    at P' loads the rigid coordinates with [f', (P' - c) x f'] (c: the FE centre of mass)."""
+    p = nominal_perturbation(coarse)
+    s_err = dataclasses.replace(p.sensors[0], offset=(4e-3, -3e-3, 0.0), rotation=(0.02, -0.01, 0.0))
+    a_err = dataclasses.replace(p.arrays[1], offset=(2e-3, -1e-3), rotation=(0.01, 0.02, 0.03))
+    p = dataclasses.replace(p, sensors=(s_err,) + p.sensors[1:], arrays=(p.arrays[0], a_err) + p.arrays[2:])
+    plant = as_built_plant(coarse, hardware, coarse_model, p)
+    c = coarse_model.center_of_mass
+    s = coarse.sensors[0]
+    d = _rotate(s_err.rotation, s.unit_direction)
+    pos = np.add(s.position, s_err.offset)
+    np.testing.assert_allclose(plant.S_eta[0, :6], np.concatenate([d, np.cross(pos - c, d)]), rtol=1e-9, atol=1e-12)
+    arr = coarse.arrays[1]
+    P = np.array([arr.center[0] + 2e-3, arr.center[1] - 1e-3, -coarse.magnets.thickness / 2])
+    axis = np.eye(3)[{"x": 0, "y": 1}[arr.thrust_axis]]
+    for col, f0 in ((2, axis), (3, np.array([0.0, 0.0, 1.0]))):  # array_2.thrust, array_2.vertical
+        f = _rotate(a_err.rotation, f0)
+        np.testing.assert_allclose(plant.B_eta[:6, col], np.concatenate([f, np.cross(P - c, f)]),
+                                   rtol=1e-9, atol=1e-12)
+
+
+def _rigid(model):
+    M = model.rigid_mass
+    return M[0, 0], model.center_of_mass, M[3:, 3:]
+
+
+def _shifted(inertia, mass, d):
+    return inertia + mass * (d @ d * np.eye(3) - np.outer(d, d))
+
+
+def test_payload_changes_rigid_mass_as_parallel_axis_theorem_says(coarse, coarse_model):
+    """0.3 kg point mass 10 mm above the bottom face, over a base node off the centre: the FE's total
+    mass, centre of mass and inertia about the new centre equal m0 + m, the mass-weighted centre and
+    I0 + m0 S(c0 - c) + m S(p - c), S(d) = |d|^2 I - d d^T (relative 1e-9: the FE sums)."""
+    mesh = coarse.layout.shell_mesh(coarse)
+    base = np.flatnonzero(mesh.base_nodes)
+    j = base[np.argmin(np.linalg.norm(mesh.nodes[base, :2] - [0.06, 0.03], axis=1))]
+    point = np.array([*mesh.nodes[j, :2], 0.01])
+    m = 0.3
+    model = as_built_model(coarse, nominal_perturbation(coarse, Payload(m, tuple(point), 0.0)), coarse_model)
+    m0, c0, I0 = _rigid(coarse_model)
+    m1, c1, I1 = _rigid(model)
+    c = (m0 * c0 + m * point) / (m0 + m)
+    assert m1 == pytest.approx(m0 + m, rel=1e-12)
+    np.testing.assert_allclose(c1, c, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(I1, _shifted(I0, m0, c0 - c) + _shifted(np.zeros((3, 3)), m, point - c),
+                               rtol=0, atol=1e-9 * np.abs(I0).max())
+    assert np.abs(model.rigid_mass[:3, 3:]).max() < 1e-9 * m1  # about the new centre of mass: no coupling
+
+
+def test_magnet_mass_spread_adds_the_magnet_volume_times_density(coarse, coarse_model):
+    """array_1's magnets 2 % heavier: the mass grows by 0.02 rho L W t_m and the centre of mass moves
+    towards array_1's centre by that mass times the lever arm (in plane)."""
+    p = nominal_perturbation(coarse)
+    p = dataclasses.replace(p, arrays=(dataclasses.replace(p.arrays[0], magnet_mass=1.02),) + p.arrays[1:])
+    model = as_built_model(coarse, p, coarse_model)
+    mg = coarse.magnets
+    dm = 0.02 * coarse.magnet_material.density * mg.length * mg.width * mg.thickness
+    m0, c0, _ = _rigid(coarse_model)
+    m1, c1, _ = _rigid(model)
+    assert m1 - m0 == pytest.approx(dm, rel=1e-9)
+    np.testing.assert_allclose(c1[:2], (m0 * c0[:2] + dm * np.array(coarse.arrays[0].center)) / m1, atol=1e-12)
+
+
+# ----------------------------------------------------------------------------------------------
+# the Monte Carlo and the tuning
+# ----------------------------------------------------------------------------------------------
+def test_dask_monte_carlo_equals_serial_and_worst_sample_replays(tmp_path, coarse, coarse_model, hardware):
+    """Three seeded samples (FE re-solved for each) on a two-worker LocalCluster give exactly the serial
+    figures; the written worst sample read back reproduces its MIMO peak exactly."""
+    from stage_sim.cluster import dask_client
+
+    serial = run_robust(coarse, hardware, SHIPPED, 3, seed=5, model=coarse_model)
+    with dask_client(workers=2, say=lambda m: None) as client:
+        remote = run_robust(coarse, hardware, SHIPPED, 3, seed=5, model=coarse_model, client=client)
+    assert remote["per_sample"] == serial["per_sample"]
+    for key in ("plant_gain", "sigma"):
+        np.testing.assert_array_equal(remote["curves"][key], serial["curves"][key])
+    assert serial["nominal"]["stable"] and len({s["mimo_ms"] for s in serial["per_sample"]}) == 3
+    files = write_robust(tmp_path, serial, coarse, SHIPPED)
+    assert all((tmp_path / f.split("/")[-1]).stat().st_size > 0 for f in files)
+    from stage_sim.pipeline import evaluate
+
+    worst = load_perturbation(files[3], coarse)
+    again = replay(evaluate(coarse, hardware, model=coarse_model).blocks, coarse_model, worst)
+    assert again["mimo_ms"] == serial["worst"]["mimo_ms"]
+
+
+def _python_control_peak(blocks):
+    """max sigma((I + P K)^-1) over the loop's frequency grid, from python-control's interconnection."""
+    import control
+
+    from stage_sim.control.frequency import frequency_grid
+
+    P = control.ss(*blocks.mimo_plant(), blocks.dt)
+    K = control.ss(*blocks.controller_bank(), blocks.dt)
+    S = control.feedback(control.ss([], [], [], np.eye(blocks.n_c), blocks.dt), control.series(K, P))
+    z = np.exp(1j * frequency_grid(blocks) * blocks.dt)
+    return np.linalg.svd(np.moveaxis(S(z), -1, 0), compute_uv=False)[:, 0].max()
+
+
+def test_mimo_aware_tuning_meets_the_bound_by_python_control(coarse, coarse_model, hardware):
+    """Eq. (8) alone leaves the MIMO peak above 2; tune_mimo brings it to <= 2 (python-control's own
+    S, relative 1e-6 as in tests/test_control.py), the closed loop stays stable."""
+    from stage_sim.control.loops import loop_blocks
+    from stage_sim.control.tuning import closed_loop_radius, tune_mimo
+
+    blocks = loop_blocks(coarse, hardware, coarse_model)
+    bound = coarse.control.max_sensitivity
+    assert _python_control_peak(blocks) > 1.2 * bound
+    pids, _, summary = tune_mimo(blocks, bound)
+    tuned = dataclasses.replace(blocks, controllers=tuple(pids))
+    assert _python_control_peak(tuned) <= bound * (1 + 1e-6)
+    assert summary["mimo_ms"] <= bound and closed_loop_radius(blocks, pids) < 1.0
+
+
+def test_robust_tuning_meets_the_bound_at_the_percentile(coarse, coarse_model, hardware):
+    """Tuned at the 100th percentile over three as-built plants (sensor and array errors five times the
+    shipped ones, no FE change): each of them meets the bound by python-control."""
+    from stage_sim.control.loops import loop_blocks
+    from stage_sim.control.tuning import tune_mimo
+    from stage_sim.plant import discretize
+    from stage_sim.tolerances import Sections, Tolerances, draw
+
+    blocks = loop_blocks(coarse, hardware, coarse_model)
+    s, a = SHIPPED.sensors, SHIPPED.arrays
+    rough = Tolerances(dataclasses.replace(s, position=5 * s.position, tilt=5 * s.tilt, gain=5 * s.gain),
+                       dataclasses.replace(a, magnet_mass=0.0, yaw=5 * a.yaw, position=5 * a.position),
+                       Sections(0.0, 0.0, 0.0, 0.0, 0.0))
+    variants = [dataclasses.replace(blocks, plant=discretize(as_built_plant(
+        coarse, hardware, coarse_model, draw(rough, coarse, 3, i)), blocks.dt)) for i in range(3)]
+    pids, _, summary = tune_mimo(blocks, coarse.control.max_sensitivity, variants, percentile=100.0)
+    for v in variants:
+        assert _python_control_peak(dataclasses.replace(v, controllers=tuple(pids))) <= 2.0 * (1 + 1e-6)
+    assert summary["variants"] == 3 and summary["unstable_variants"] == 0
