@@ -126,14 +126,16 @@ def tune_mimo(blocks, ms_max, variants=(), percentile=100.0):
     """Tune the channels of `blocks` so that the MIMO sensitivity peak is <= ms_max on the nominal
     plant (variants empty), or at `percentile` (nearest rank, unstable = infinite) over `variants`
     (LoopBlocks of as-built plants under the same T_y, T_u). Returns (pids, reports, summary); the
-    summary has the SISO bound used per channel, the achieved peak and the steps taken. ModelError
-    naming the design's control.max_sensitivity if a channel would need a bound below MIN_BOUND."""
+    summary has the SISO bound used per channel, the achieved peak and the steps taken. A channel whose
+    bound cannot be tightened (no stable loop meets it, or below MIN_BOUND) keeps its controller; ModelError
+    naming the design's control.max_sensitivity when every channel that carries the peak is there."""
     cases = list(variants) or [blocks]
     grids = [frequency_grid(b) for b in cases]
     plants = [b.frequency_response(w) for b, w in zip(cases, grids)]
     omega = frequency_grid(blocks)
     pids, reports = tune_all(blocks, ms_max)
     bounds = [ms_max] * blocks.n_c
+    floor = set()  # channels whose SISO bound cannot be tightened further
     steps = 0
     while True:
         evals = []
@@ -149,18 +151,19 @@ def tune_mimo(blocks, ms_max, variants=(), percentile=100.0):
         if at["value"] <= ms_max:
             break
         weight = np.maximum(np.abs(at["u"]), np.abs(at["v"]))
-        involved = np.flatnonzero(weight >= INVOLVED * weight.max())
+        involved = [k for k in np.flatnonzero(weight >= INVOLVED * weight.max()) if k not in floor]
+        if not involved:
+            raise ModelError(blocks.design.path, "control.max_sensitivity", ms_max,
+                             f"the MIMO sensitivity peak stays above it (at the {percentile:g}th percentile: "
+                             f"{at['value']:.3g}) with the channels that carry it at their lowest feasible SISO "
+                             f"bounds {({blocks.channels[k]: round(bounds[k], 3) for k in sorted(floor)})}")
         for k in involved:
-            bounds[k] *= BOUND_STEP
-            if bounds[k] < MIN_BOUND:
-                raise ModelError(blocks.design.path, "control.max_sensitivity", ms_max,
-                                 f"the MIMO sensitivity peak stays above it (at the {percentile:g}th percentile: "
-                                 f"{at['value']:.3g}) until channel {blocks.channels[k]} would need a SISO "
-                                 f"bound below {MIN_BOUND}")
-            pid, rep = tune_channel(blocks, k, bounds[k], omega)
+            pid, rep = (None, None) if bounds[k] * BOUND_STEP < MIN_BOUND else tune_channel(
+                blocks, k, bounds[k] * BOUND_STEP, omega)
             if pid is None:
-                raise ModelError(blocks.design.path, f"control.max_sensitivity (channel {blocks.channels[k]})",
-                                 bounds[k], rep["reason"])
+                floor.add(k)  # no stable loop meets a tighter SISO bound: keep this channel as it is
+                continue
+            bounds[k] *= BOUND_STEP
             pids[k], reports[k] = pid, rep
         steps += 1
     summary = {"percentile": percentile, "variants": len(variants), "mimo_ms": float(at["value"]), "steps": steps,
