@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import sys
@@ -177,8 +178,12 @@ def cmd_codesign(args):
     _precheck_designs(args, ("table2.md",))
     if args.max_eval < 1:
         raise ModelError("<command line>", "--max-eval", args.max_eval, "at least 1")
-    rows, md = run_codesign(args.baseline, args.proposed, args.hardware, args.out, algorithm=args.algorithm,
-                            max_eval=args.max_eval, write_models=not args.dry_run, progress=_progress)
+    from .cluster import dask_client
+
+    with dask_client(args.scheduler, args.workers, say=_progress) as client:
+        rows, md = run_codesign(args.baseline, args.proposed, args.hardware, args.out, algorithm=args.algorithm,
+                                max_eval=args.max_eval, write_models=not args.dry_run, progress=_progress,
+                                client=client)
     _progress(f"[codesign] wrote {args.out}/table2.md and table2.json"
               + ("" if args.dry_run else f"; updated {args.baseline} and {args.proposed}")
               + f" ({rows['wall_time_s']:.0f} s)")
@@ -415,6 +420,30 @@ def _playback_options(p):
     p.add_argument("--live", action="store_true", help="with --html, also serve the live page")
 
 
+def cmd_robust(args):
+    from .cluster import dask_client
+    from .config import load_design
+    from .robust import run_robust, write_robust
+    from .tolerances import load_tolerances
+
+    design, hardware, tolerances = load_design(args.design), _load_hardware(args), load_tolerances(args.tolerances)
+    tolerances.check_design(design)
+    if not 1 <= args.samples <= 100000:
+        raise ModelError("<command line>", "--samples", args.samples, "1 to 100000")
+    _check_output(f"{args.out}/robust_{design.name}.json", (".json",), "--out")
+    with contextlib.ExitStack() as stack:
+        client = None if args.serial else stack.enter_context(dask_client(args.scheduler, args.workers, say=_progress))
+        result = run_robust(design, hardware, tolerances, args.samples, seed=args.seed, client=client, say=_progress,
+                            tuning=args.tuning, percentile=args.percentile, tune_samples=args.tune_samples)
+    _progress("[robust] wrote " + ", ".join(str(p) for p in write_robust(args.out, result, design, tolerances)))
+    lo, hi = result["probability_unstable_ci95"]
+    text = (f"{design.name}: {result['unstable']} of {result['samples']} unstable (95 % CI {lo:.3f}-{hi:.3f}); MIMO peak "
+            f"nominal {result['nominal']['mimo_ms']:.2f}, median {result['mimo_ms']['median']:.2f}, "
+            f"p95 {result['mimo_ms']['p95']:.2f}")
+    _emit(args, {k: v for k, v in result.items() if k != "curves"}, text)
+    return 0
+
+
 def _hardware_option(p):
     p.add_argument("--hardware", default=HARDWARE, help="hardware file (default: the shipped models/hardware.toml)")
 
@@ -434,6 +463,12 @@ def _load_hardware(args):
     if law:
         hardware = dataclasses.replace(hardware, commutation=dataclasses.replace(hardware.commutation, law=law))
     return hardware
+
+
+def _cluster_options(p):
+    p.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786 (its "
+                   "workers need the same stage-sim installed; default: a LocalCluster on this machine)")
+    p.add_argument("--workers", type=int, help="LocalCluster worker processes (default: one per core)")
 
 
 def _json_option(p):
@@ -499,6 +534,7 @@ def build_parser():
     c.add_argument("--max-eval", type=int, default=300, help="NLopt evaluation limit per design (default 300)")
     c.add_argument("--out", default="out", help="directory for table2.md / table2.json (default out)")
     c.add_argument("--dry-run", action="store_true", help="do not rewrite the model files")
+    _cluster_options(c)
     c.add_argument("--json", action="store_true", help="print JSON instead of the markdown table")
     c.set_defaults(func=cmd_codesign)
 
@@ -540,6 +576,33 @@ def build_parser():
     sm.add_argument("--meshcat", action="store_true", help="play the last design's run in Meshcat afterwards")
     _json_option(sm)
     sm.set_defaults(func=cmd_simulate)
+
+    rb = sub.add_parser("robust", help="Monte Carlo over the tolerances: probability of MIMO instability, MIMO "
+                        "peak, Ms and bandwidth distributions, worst sample",
+                        description="Draw as-built stages from the tolerance file (sensor and array position, tilt "
+                                    "and gain errors, force constants, rib and base sections, magnet masses, "
+                                    "payload), keep the controllers, decoupling and commutation nominal, and report "
+                                    "the probability of MIMO instability (with its 95 % interval), the MIMO "
+                                    "sensitivity peak, per-channel Ms and bandwidth over the samples and the worst "
+                                    "sample (a perturbation file that replays it); histogram and Bode-envelope "
+                                    "PNGs, JSON. Runs on Dask: a LocalCluster here by default, or --scheduler.")
+    rb.add_argument("design", help="stage design file")
+    rb.add_argument("--samples", type=int, default=100, help="as-built samples (default 100)")
+    rb.add_argument("--tolerances", default=str(model_path("tolerances.toml")),
+                    help="tolerance file (default: the shipped models/tolerances.toml)")
+    rb.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (default 0; sample i uses [seed, i])")
+    rb.add_argument("--tuning", choices=["siso", "mimo", "robust"], default="siso",
+                    help="siso: eq. 8 per channel (default); mimo: the MIMO sensitivity peak <= the design's bound "
+                         "on the nominal plant; robust: at --percentile over --tune-samples other samples")
+    rb.add_argument("--percentile", type=float, default=90.0, help="percentile of --tuning robust (default 90)")
+    rb.add_argument("--tune-samples", type=int, default=40, help="samples --tuning robust tunes on (default 40)")
+    _cluster_options(rb)
+    rb.add_argument("--serial", action="store_true", help="no Dask: run the samples in this process")
+    rb.add_argument("--out", default="out", help="output directory (default out)")
+    _hardware_option(rb)
+    _commutation_option(rb)
+    _json_option(rb)
+    rb.set_defaults(func=cmd_robust)
 
     pb = sub.add_parser("playback", help="animate a simulation log or a mode shape in Meshcat (HTTP)",
                         description="Show the stage moving and deforming in Drake's Meshcat (a local web "

@@ -41,7 +41,7 @@ from .fem.assembly import assemble, part_sections
 from .fem.modal import modal_from_matrices
 from .fem.shell import stack_sections
 from .geometry import MAGNET
-from .instruments import footprints, force_directions
+from .instruments import footprints
 from .io import output_set
 from .magnetics import build_motor
 from .pipeline import MIN_MODES, evaluate
@@ -144,20 +144,19 @@ def force_gains(design, hardware, perturbation: Perturbation) -> np.ndarray:
 
 
 def as_built_plant(design, hardware, model, perturbation: Perturbation):
-    """plant.ModalPlant of the as-built stage (module doc) on the as-built modal model."""
+    """plant.ModalPlant of the as-built stage (module doc) on the as-built modal model: sensors and arrays
+    where they really are, each array's wrench turned by its orientation error and scaled by its force
+    constant's (true actuator gain G_true = blockdiag(R_a, R_a) G gain; the commutation stays nominal),
+    sensor gain errors on the sensor rows."""
     plant = build_plant(model, as_built_instruments(design, perturbation), hardware)
-    ne, n_arr = plant.n_eta, len(design.arrays)
-    Phi_P = plant.C_arrays[:3 * n_arr, :ne]  # array-point displacements per modal coordinate
-    R = block_diag(*[Rotation.from_rotvec(e.rotation).as_matrix() for e in perturbation.arrays])
-    B_eta = Phi_P.T @ (R @ force_directions(design)) * force_gains(design, hardware, perturbation)
-    Minv = np.eye(ne)
-    Minv[:6, :6] = np.linalg.inv(plant.rigid_mass)
-    B = plant.B.copy()
-    B[ne:2 * ne] = Minv @ B_eta
+    ne = plant.n_eta
+    R = block_diag(*[np.kron(np.eye(2), Rotation.from_rotvec(e.rotation).as_matrix()) for e in perturbation.arrays])
+    G = R @ plant.actuator_gain * force_gains(design, hardware, perturbation)
     gain = np.array([e.gain for e in perturbation.sensors])[:, None]
     A = plant.A.copy()
     A[2 * ne:, :ne] *= gain
-    return dataclasses.replace(plant, A=A, B=B, B_eta=B_eta, S_eta=gain * plant.S_eta, C_raw=gain * plant.C_raw)
+    return dataclasses.replace(plant, A=A, B=plant.B_wrench @ G, B_eta=plant.B_eta_wrench @ G, actuator_gain=G,
+                               S_eta=gain * plant.S_eta, C_raw=gain * plant.C_raw)
 
 
 def as_built_blocks(blocks: LoopBlocks, model, perturbation: Perturbation, file="<memory>") -> LoopBlocks:

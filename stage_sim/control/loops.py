@@ -21,7 +21,7 @@ from ..plant import build_plant, discretize, zoh
 from .decoupling import channel_names, decoupling
 from .frequency import bandwidth, frequency_grid, margins, ss_response
 from .siso import PID, digital_response, discrete_state_space
-from .tuning import tune_all
+from .tuning import sensitivity_peak, tune_all
 
 
 def actuator_pipeline(design, hardware):
@@ -231,10 +231,7 @@ def mimo_stability(blocks):
     """Spectral radius of the full closed loop (stable < 1) and the MIMO sensitivity peak."""
     rho = float(np.abs(np.linalg.eigvals(blocks.closed_loop_matrix())).max())
     omega, _, G, C = loop_gains(blocks)
-    I = np.eye(blocks.n_c)
-    S = np.linalg.inv(I + G * C[:, None, :])  # G diag(C)
-    sigma = np.linalg.svd(S, compute_uv=False)[:, 0]
-    return {"spectral_radius": rho, "stable": rho < 1.0, "mimo_ms": float(sigma.max())}
+    return {"spectral_radius": rho, "stable": rho < 1.0, "mimo_ms": float(sensitivity_peak(G, C)["peak"])}
 
 
 def loop_table(design, hardware, blocks: LoopBlocks) -> dict:

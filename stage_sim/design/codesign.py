@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from ..config import load_design, load_hardware
-from ..io import process_pool
+from ..cluster import map_ordered
 from ..pipeline import evaluate
 from ..present import write_design, write_table2
 
@@ -56,14 +56,15 @@ def evaluate_designs(designs, hardware, place_sensors=False, progress=print, eva
 
 
 def run_codesign(baseline_path, proposed_path, hardware_path, out_dir, algorithm="LN_COBYLA", max_eval=300,
-                 write_models=True, progress=print):
-    """The whole pipeline; returns the Table 2 rows and writes out_dir/table2.{md,json}."""
+                 write_models=True, progress=print, client=None):
+    """The whole pipeline; returns the Table 2 rows and writes out_dir/table2.{md,json}. The two geometry
+    optimizations run on the Dask `client` (cluster.dask_client; None: one after the other here)."""
     t0 = time.perf_counter()
     hardware = load_hardware(hardware_path)
     paths = {"baseline": baseline_path, "proposed": proposed_path}
     progress(f"[codesign] geometry optimization (eq. 1, {algorithm}) of both designs in parallel ...")
-    with process_pool(2) as pool:
-        results = dict(pool.map(_optimize, [(p, algorithm, max_eval, True) for p in paths.values()]))
+    results = dict(map_ordered(_optimize, [(p, algorithm, max_eval, True) for p in paths.values()], client,
+                               say=progress, label="codesign"))
     designs, notes = {}, {}
     for name, path in paths.items():
         r = results[path]
