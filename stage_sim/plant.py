@@ -106,10 +106,11 @@ def set_flexible_modes(A, ne, omegas, zetas):
 
 def array_rotations(model, design, n_eta) -> np.ndarray:
     """(A, 3, n_eta) rotation of the magnet block per unit coordinate: the curl of the displacement
-    field, theta = (d w/dy, -d w/dx, (d v/dx - d u/dy) / 2), by central differences across the magnet
-    footprint at the array centre's height (the average over the bonded block; exact for rigid modes)."""
+    field, theta = (d w/dy, -d w/dx, (d v/dx - d u/dy) / 2), by central differences over the middle half
+    of the magnet footprint at the array centre's height (about the bonded block's mean rotation, the
+    points inside the base also for an array moved a few mm; exact for rigid modes)."""
     P = array_points(design)
-    hx, hy = design.magnets.length / 2, design.magnets.width / 2
+    hx, hy = design.magnets.length / 4, design.magnets.width / 4
     offsets = np.array([[hx, 0, 0], [-hx, 0, 0], [0, hy, 0], [0, -hy, 0]])
     phi = model.shape_at((P[:, None, :] + offsets[None]).reshape(-1, 3))[:, :, :n_eta].reshape(len(P), 4, 3, n_eta)
     dx, dy = (phi[:, 0] - phi[:, 1]) / (2 * hx), (phi[:, 2] - phi[:, 3]) / (2 * hy)  # (A, 3, n_eta)

@@ -11,6 +11,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from stage_sim.actuation import Actuators
 from stage_sim.config import load_hardware
 from stage_sim.errors import ModelError
 from stage_sim.pipeline import modal_model
@@ -164,8 +165,10 @@ def _rotate(r, v):
 
 
 def test_moved_and_tilted_instruments_follow_rigid_body_kinematics(coarse, coarse_model, hardware):
-    """A sensor reads d'.(t + theta x (p' - c)): rigid columns [d', (p' - c) x d']; an array's force f'
-    at P' loads the rigid coordinates with [f', (P' - c) x f'] (c: the FE centre of mass)."""
+    """A sensor reads d'.(t + theta x (p' - c)): rigid columns [d', (p' - c) x d']; an array's wrench per
+    unit command (force f, torque tau about its centre: stage_sim.actuation's gain, turned by the array's
+    orientation error) at P' loads the rigid coordinates with [f', (P' - c) x f' + tau'] (c: the FE
+    centre of mass)."""
     p = nominal_perturbation(coarse)
     s_err = dataclasses.replace(p.sensors[0], offset=(4e-3, -3e-3, 0.0), rotation=(0.02, -0.01, 0.0))
     a_err = dataclasses.replace(p.arrays[1], offset=(2e-3, -1e-3), rotation=(0.01, 0.02, 0.03))
@@ -178,10 +181,10 @@ def test_moved_and_tilted_instruments_follow_rigid_body_kinematics(coarse, coars
     np.testing.assert_allclose(plant.S_eta[0, :6], np.concatenate([d, np.cross(pos - c, d)]), rtol=1e-9, atol=1e-12)
     arr = coarse.arrays[1]
     P = np.array([arr.center[0] + 2e-3, arr.center[1] - 1e-3, -coarse.magnets.thickness / 2])
-    axis = np.eye(3)[{"x": 0, "y": 1}[arr.thrust_axis]]
-    for col, f0 in ((2, axis), (3, np.array([0.0, 0.0, 1.0]))):  # array_2.thrust, array_2.vertical
-        f = _rotate(a_err.rotation, f0)
-        np.testing.assert_allclose(plant.B_eta[:6, col], np.concatenate([f, np.cross(P - c, f)]),
+    G = Actuators(coarse, hardware).gain()
+    for col in (2, 3):  # array_2.thrust, array_2.vertical
+        f, tau = _rotate(a_err.rotation, G[6:9, col]), _rotate(a_err.rotation, G[9:12, col])
+        np.testing.assert_allclose(plant.B_eta[:6, col], np.concatenate([f, np.cross(P - c, f) + tau]),
                                    rtol=1e-9, atol=1e-12)
 
 
