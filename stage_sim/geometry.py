@@ -1,15 +1,19 @@
 """theta_p -> rib layout, watertight trimesh solid (mass, inertia, STL) and the conforming shell mesh.
 
-The cross + frame + diagonals layout family (layouts.CrossDiagonalLayout). Stage frame
-(docs/architecture.md): origin at the centre of the base's bottom face, z up; ribs on top of the base,
-magnet arrays bonded under the four corners (z in [-t_m, 0]).
+The builders of the layout families (stage_sim.layouts): `build_shell_mesh` and `build_solid` ask the
+design's layout for its own. Stage frame (docs/architecture.md): origin at the centre of the base's
+bottom face, z up; ribs on top of the base, magnet arrays bonded under the four corners (z in [-t_m, 0]).
 
-The shell mesh conforms to every rib line and to both diagonals with quadrilaterals only:
+Cross + frame + diagonals (layouts.CrossDiagonalLayout): the shell mesh conforms to every rib line and
+to both diagonals with quadrilaterals only:
 a tensor grid with the same symmetric coordinates in x and y has the diagonals through its nodes; each
 grid cell is split 2 x 2, except the cells a diagonal crosses, which are split along that diagonal into
 two triangles of three quadrilaterals each (edge midpoints and centroid). Ribs are vertical shell strips
 extruded from base-mesh edges. theta_p only moves node heights and changes shell thicknesses, so the
 mesh topology (and the FE matrix pattern) is the same for every design: frequencies are smooth in theta_p.
+
+Orthogonal rib grid (layouts.OrthogonalGridLayout): a tensor grid of rectangles through every rib line,
+magnet edge and the frame in x and y separately, the ribs extruded from it the same way.
 """
 from __future__ import annotations
 
@@ -23,6 +27,9 @@ from .instruments import footprints
 BASE, MAGNET, RIB, DIAGONAL = 0, 1, 2, 3
 SOLID_MIN_HEIGHT = 1e-6  # m: thinner diagonal ribs are left out of the boolean solid (not a volume; < 3 mg)
 PART_NAMES = {BASE: "base", MAGNET: "base+magnet", RIB: "rib", DIAGONAL: "diagonal"}
+# viewer colour (RGB in 0..1) of each part tag; a layout family uses the tags it lists in its PARTS
+PART_COLOURS = {BASE: (0.72, 0.74, 0.78), MAGNET: (0.78, 0.16, 0.12), RIB: (0.22, 0.42, 0.78),
+                DIAGONAL: (0.96, 0.56, 0.05)}
 
 
 @dataclass(frozen=True)
@@ -54,6 +61,31 @@ class Stage:
         return self.structure_mass + self.magnet_mass
 
 
+def split_lines(positions, h):
+    """Sorted coordinates (m) through every given position, each interval split evenly into pieces <= h."""
+    pos = sorted(positions)
+    lines = [pos[0]]
+    for a, b in zip(pos[:-1], pos[1:]):
+        if b - a < 1e-9:
+            continue
+        n = max(1, math.ceil((b - a) / h - 1e-9))
+        lines.extend(a + (b - a) * np.arange(1, n + 1) / n)
+    return np.array(lines)
+
+
+def grading_lines(lines, edge):
+    """Extra coordinates a quarter of the neighbouring interval either side of `edge` (one of `lines`)."""
+    k = np.argmin(np.abs(lines - edge))
+    return [edge + 0.25 * (lines[k + side] - edge) for side in (-1, 1) if 0 <= k + side < len(lines)]
+
+
+def refine(c):
+    """Coordinates c with every interval's midpoint inserted (the 2 x 2 split of each coarse cell)."""
+    f = np.empty(2 * len(c) - 1)
+    f[0::2], f[1::2] = c, 0.5 * (c[:-1] + c[1:])
+    return f
+
+
 def grid_lines(design):
     """Coarse grid coordinates (same in x and y, symmetric): every rib line, magnet edge and the frame.
 
@@ -67,22 +99,8 @@ def grid_lines(design):
     edge = float(fp.min())  # the arrays' edge nearest the centre: where the thin base meets a block
     required = {0.0, half, *(float(v) for v in fp.ravel())}
     required.update(design.layout.rib_lines)
-    pos = sorted(r for r in required if 0.0 <= r <= half)
-    coarse_h = 2.0 * design.mesh.element_size
-    lines = [0.0]
-    for a, b in zip(pos[:-1], pos[1:]):
-        if b - a < 1e-9:
-            continue
-        n = max(1, math.ceil((b - a) / coarse_h - 1e-9))
-        lines.extend(a + (b - a) * np.arange(1, n + 1) / n)
-    lines = np.array(lines)
-    grading = []
-    for side in (-1, 1):
-        k = np.argmin(np.abs(lines - edge))
-        if 0 <= k + side < len(lines):
-            step = lines[k + side] - edge
-            grading.append(edge + 0.25 * step)
-    lines = np.sort(np.concatenate([lines, grading]))
+    lines = split_lines([r for r in required if 0.0 <= r <= half], 2.0 * design.mesh.element_size)
+    lines = np.sort(np.concatenate([lines, grading_lines(lines, edge)]))
     return np.concatenate([-lines[:0:-1], lines])
 
 
@@ -100,13 +118,73 @@ def rib_levels(geometry, diagonal_layers, upper_layers):
 
 
 def build_shell_mesh(design):
+    """The design's shell mesh, from its layout family (public API)."""
+    return design.layout.shell_mesh(design)
+
+
+def build_solid(design):
+    """The design's (aluminium structure, magnet arrays) solids, from its layout family (public API)."""
+    return design.layout.solid(design)
+
+
+def magnet_parts(design, base_xy, quads):
+    """(E,) part tag of base quads: MAGNET where the quad's centroid lies on a magnet footprint, else BASE."""
+    cxy = base_xy[quads].mean(1)
+    in_magnet = np.zeros(len(quads), bool)
+    for lo, hi in footprints(design):
+        in_magnet |= np.all((cxy > lo) & (cxy < hi), axis=1)
+    return np.where(in_magnet, MAGNET, BASE)
+
+
+def extruded_shell(design, base_xy, base_quads, levels, rib_lines, rib_lengths, crossings):
+    """ShellMesh of a base mesh and its ribs: each rib line (a sequence of base-node indices) is extruded
+    into vertical shell strips through the node heights `levels` (m, levels[0] = base mid-surface).
+
+    rib_lines: [(lines, top level, part tag)]; rib nodes of one base node and level are shared by every
+    rib through it (crossing ribs are connected). rib_lengths / crossings: the mass corrections
+    (fem.assembly.part_sections)."""
+    n_base = len(base_xy)
+    column = {}  # (base node, level) -> node id
+    extra_nodes = []
+
+    def col(b, lev):
+        if lev == 0:
+            return b
+        key = (b, lev)
+        if key not in column:
+            column[key] = n_base + len(extra_nodes)
+            extra_nodes.append((b, lev))
+        return column[key]
+
+    rib_quads, rib_part = [], []
+    for lines, top, part in rib_lines:
+        for line in lines:
+            for a, b in zip(line[:-1], line[1:]):
+                for lev in range(top):
+                    rib_quads.append((col(a, lev), col(b, lev), col(b, lev + 1), col(a, lev + 1)))
+                    rib_part.append(part)
+    extra = np.array(extra_nodes, dtype=np.int64).reshape(-1, 2)
+    nodes = np.zeros((n_base + len(extra), 3))
+    nodes[:n_base, :2] = base_xy
+    nodes[:n_base, 2] = levels[0]
+    nodes[n_base:, :2] = base_xy[extra[:, 0]]
+    nodes[n_base:, 2] = levels[extra[:, 1]]
+    base_nodes = np.zeros(len(nodes), bool)
+    base_nodes[:n_base] = True
+    base_quads = np.asarray(base_quads, dtype=np.int64)
+    return ShellMesh(nodes=nodes, quads=np.concatenate([base_quads, np.array(rib_quads, dtype=np.int64).reshape(-1, 4)]),
+                     part=np.concatenate([magnet_parts(design, base_xy, base_quads),
+                                          np.array(rib_part, dtype=np.int64)]),
+                     base_nodes=base_nodes, rib_lengths=rib_lengths, crossings=crossings)
+
+
+def cross_diagonal_mesh(design):
     """Conforming quadrilateral shell mesh of base, ribs and diagonals (see module docstring)."""
     g, m = design.geometry, design.mesh
     half = design.layout.size / 2
     c = grid_lines(design)
     n = len(c) - 1
-    f = np.empty(2 * n + 1)
-    f[0::2], f[1::2] = c, 0.5 * (c[:-1] + c[1:])
+    f = refine(c)
     nf = len(f)
     fid = np.arange(nf * nf).reshape(nf, nf)  # fid[i, j] -> node at (f[i], f[j])
     xy = [np.stack(np.meshgrid(f, f, indexing="ij"), -1).reshape(-1, 2)]
@@ -147,13 +225,6 @@ def build_shell_mesh(design):
                 mab, mbc = edge_mid[(a, b)], edge_mid[(b, cc)]
                 quads.extend([(a, mab, gnode, center), (mab, b, mbc, gnode), (gnode, mbc, cc, center)])
     base_xy = np.concatenate(xy)
-    n_base = len(base_xy)
-    quads = np.array(quads, dtype=np.int64)
-    cxy = base_xy[quads].mean(1)
-    in_magnet = np.zeros(len(quads), bool)
-    for lo, hi in footprints(design):
-        in_magnet |= np.all((cxy > lo) & (cxy < hi), axis=1)
-    parts = [np.where(in_magnet, MAGNET, BASE)]
 
     # Rib lines as sequences of fine-grid base nodes.
     rib_pos = sorted({half, *design.layout.rib_lines} | {-half, *(-r for r in design.layout.rib_lines)})
@@ -164,44 +235,51 @@ def build_shell_mesh(design):
         ortho_lines.append(fid[:, k])  # along x at y = p
         ortho_lines.append(fid[k, :])  # along y at x = p
     diag_lines = [fid[np.arange(nf), np.arange(nf)], fid[np.arange(nf), np.arange(nf)[::-1]]]
-
     levels = rib_levels(g, m.diagonal_layers, m.upper_layers)
-    n_lower = m.diagonal_layers
-    column = {}  # (base node, level) -> node id
-    extra_nodes = []
-
-    def col(b, lev):
-        if lev == 0:
-            return b
-        key = (b, lev)
-        if key not in column:
-            column[key] = n_base + len(extra_nodes)
-            extra_nodes.append((b, lev))
-        return column[key]
-
-    rib_quads, rib_part = [], []
-    for lines, top, part in ((ortho_lines, len(levels) - 1, RIB), (diag_lines, n_lower, DIAGONAL)):
-        for line in lines:
-            for a, b in zip(line[:-1], line[1:]):
-                for lev in range(top):
-                    rib_quads.append((col(a, lev), col(b, lev), col(b, lev + 1), col(a, lev + 1)))
-                    rib_part.append(part)
-    extra = np.array(extra_nodes, dtype=np.int64).reshape(-1, 2)
-    nodes = np.zeros((n_base + len(extra), 3))
-    nodes[:n_base, :2] = base_xy
-    nodes[:n_base, 2] = levels[0]
-    nodes[n_base:, :2] = base_xy[extra[:, 0]]
-    nodes[n_base:, 2] = levels[extra[:, 1]]
-    base_nodes = np.zeros(len(nodes), bool)
-    base_nodes[:n_base] = True
-
     size = design.layout.size
     n_ortho = len(rib_pos)  # lines per direction
     rib_lengths = {RIB: 2 * n_ortho * size, DIAGONAL: 2 * math.sqrt(2) * size}
-    return ShellMesh(nodes=nodes, quads=np.concatenate([quads, np.array(rib_quads, dtype=np.int64)]),
-                     part=np.concatenate(parts + [np.array(rib_part, dtype=np.int64)]),
-                     base_nodes=base_nodes, rib_lengths=rib_lengths,
-                     crossings=_crossing_areas(design, rib_pos))
+    return extruded_shell(design, base_xy, quads, levels,
+                          [(ortho_lines, len(levels) - 1, RIB), (diag_lines, m.diagonal_layers, DIAGONAL)],
+                          rib_lengths, _crossing_areas(design, rib_pos))
+
+
+def grid_axis(positions, half, element_size, edges):
+    """Fine mesh coordinates (m) along one axis of the rib grid: through the frame (+-half), every
+    position, graded a quarter coarse cell either side of every magnet edge in `edges` (as grid_lines),
+    coarse cells <= 2 x element_size, each split in two."""
+    c = split_lines([-half, half, *positions, *edges], 2.0 * element_size)
+    grading = [v for e in edges for v in grading_lines(c, e)]
+    return refine(np.unique(np.concatenate([c, grading])))
+
+
+def orthogonal_grid_mesh(design):
+    """Shell mesh of the orthogonal rib grid (layouts.OrthogonalGridLayout): a tensor grid of rectangles
+    (x and y coordinates from grid_axis) and the ribs along y at x = -half, rib_x..., +half and along x
+    at y = -half, rib_y..., +half, each with diagonal_layers + upper_layers evenly spaced layers from the
+    base mid-surface to the rib top (the family has no diagonal-rib level)."""
+    lay, g, m = design.layout, design.geometry, design.mesh
+    half = lay.size / 2
+    fp = footprints(design)
+    axes = []
+    for k, ribs in enumerate((lay.rib_x, lay.rib_y)):
+        edges = sorted({float(v) for v in fp[:, :, k].ravel() if abs(v) < half - 1e-9})
+        axes.append(grid_axis(ribs, half, m.element_size, edges))
+    fx, fy = axes
+    fid = np.arange(len(fx) * len(fy)).reshape(len(fx), len(fy))  # fid[i, j] -> node at (fx[i], fy[j])
+    base_xy = np.stack(np.meshgrid(fx, fy, indexing="ij"), -1).reshape(-1, 2)
+    quads = np.column_stack([fid[:-1, :-1].ravel(), fid[1:, :-1].ravel(), fid[1:, 1:].ravel(),
+                             fid[:-1, 1:].ravel()])  # counter-clockwise seen from +z
+    ix = {round(v, 12): i for i, v in enumerate(fx)}
+    iy = {round(v, 12): j for j, v in enumerate(fy)}
+    xs, ys = (-half, *lay.rib_x, half), (-half, *lay.rib_y, half)
+    lines = [fid[ix[round(p, 12)], :] for p in xs] + [fid[:, iy[round(p, 12)]] for p in ys]
+    n_layers = m.diagonal_layers + m.upper_layers
+    t = g.base_thickness
+    levels = t / 2 + (t / 2 + g.rib_height) * np.arange(n_layers + 1) / n_layers
+    # every rib line spans the stage; each x-line crosses each y-line in a w x w square counted twice
+    return extruded_shell(design, base_xy, quads, levels, [(lines, n_layers, RIB)],
+                          {RIB: (len(xs) + len(ys)) * lay.size}, {RIB: len(xs) * len(ys) * g.rib_width**2})
 
 
 def _crossing_areas(design, rib_pos):
@@ -238,21 +316,34 @@ def _box(lo, hi):
     return trimesh.creation.box(extents=hi - lo, transform=trimesh.transformations.translation_matrix((lo + hi) / 2))
 
 
-def build_solid(design):
+def rib_boxes(half, t, top, w, xs, ys):
+    """Boxes of the ribs along y at x in xs and along x at y in ys (width w, from z = t to top), and of
+    the frame ribs, flush with the stage edges."""
+    boxes = [_box([p - w / 2, -half, t], [p + w / 2, half, top]) for p in xs]
+    boxes += [_box([-half, p - w / 2, t], [half, p + w / 2, top]) for p in ys]
+    for s in (-1, 1):
+        edge = sorted((s * half, s * (half - w)))
+        boxes.append(_box([-half, edge[0], t], [half, edge[1], top]))
+        boxes.append(_box([edge[0], -half, t], [edge[1], half, top]))
+    return boxes
+
+
+def magnet_solid(design):
+    """The bonded magnet arrays under the base (z in [-t_m, 0]) as one trimesh."""
+    import trimesh
+
+    tm = design.magnets.thickness
+    return trimesh.util.concatenate([_box([lo[0], lo[1], -tm], [hi[0], hi[1], 0.0]) for lo, hi in footprints(design)])
+
+
+def cross_diagonal_solid(design):
     """Watertight solids (trimesh, manifold3d booleans): (aluminium structure, magnet arrays)."""
     import trimesh
 
     g = design.geometry
     half, t = design.layout.size / 2, g.base_thickness
-    parts = [_box([-half, -half, 0.0], [half, half, t])]
-    top = t + g.rib_height
-    w = g.rib_width
-    for p in sorted({*design.layout.rib_lines, *(-r for r in design.layout.rib_lines)}):
-        parts.append(_box([-half, p - w / 2, t], [half, p + w / 2, top]))
-        parts.append(_box([p - w / 2, -half, t], [p + w / 2, half, top]))
-    for s in (-1, 1):  # frame, flush with the stage edges
-        parts.append(_box([-half, s * half - w / 2 - s * w / 2, t], [half, s * half + w / 2 - s * w / 2, top]))
-        parts.append(_box([s * half - w / 2 - s * w / 2, -half, t], [s * half + w / 2 - s * w / 2, half, top]))
+    lines = sorted({*design.layout.rib_lines, *(-r for r in design.layout.rib_lines)})
+    parts = [_box([-half, -half, 0.0], [half, half, t]), *rib_boxes(half, t, t + g.rib_height, g.rib_width, lines, lines)]
     if g.diagonal_height > SOLID_MIN_HEIGHT:
         clip = _box([-half, -half, t - 1e-3], [half, half, t + g.diagonal_height])
         length = design.layout.size * math.sqrt(2) + 2 * g.diagonal_width
@@ -261,18 +352,25 @@ def build_solid(design):
             bar.apply_transform(trimesh.transformations.rotation_matrix(angle, [0, 0, 1]))
             bar.apply_translation([0, 0, t + g.diagonal_height / 2])
             parts.append(trimesh.boolean.intersection([bar, clip], engine="manifold"))
-    structure = trimesh.boolean.union(parts, engine="manifold")
-    tm = design.magnets.thickness
-    magnets = trimesh.util.concatenate([_box([lo[0], lo[1], -tm], [hi[0], hi[1], 0.0])
-                                        for lo, hi in footprints(design)])
-    return structure, magnets
+    return trimesh.boolean.union(parts, engine="manifold"), magnet_solid(design)
+
+
+def orthogonal_grid_solid(design):
+    """Watertight solids of the orthogonal rib grid: (aluminium structure, magnet arrays)."""
+    import trimesh
+
+    lay, g = design.layout, design.geometry
+    half, t = lay.size / 2, g.base_thickness
+    parts = [_box([-half, -half, 0.0], [half, half, t]),
+             *rib_boxes(half, t, t + g.rib_height, g.rib_width, lay.rib_x, lay.rib_y)]
+    return trimesh.boolean.union(parts, engine="manifold"), magnet_solid(design)
 
 
 def build_stage(design):
     """Solid model and shell mesh of a design, from its layout family (public API)."""
     import trimesh
 
-    structure, magnets = design.layout.solid(design)
+    structure, magnets = build_solid(design)
     rho_s, rho_m = design.stage_material.density, design.magnet_material.density
     m_s, m_m = structure.volume * rho_s, magnets.volume * rho_m
     com = (structure.center_mass * m_s + magnets.center_mass * m_m) / (m_s + m_m)
@@ -282,4 +380,4 @@ def build_stage(design):
         inertia += body.moment_inertia * mass / body.volume + mass * (d @ d * np.eye(3) - np.outer(d, d))
     solid = trimesh.boolean.union([structure, magnets], engine="manifold")
     return Stage(design=design, solid=solid, structure_mass=m_s, magnet_mass=m_m, center_of_mass=com,
-                 inertia=inertia, shell_mesh=design.layout.shell_mesh(design))
+                 inertia=inertia, shell_mesh=build_shell_mesh(design))

@@ -7,9 +7,12 @@ import scipy.sparse as sp
 from ..geometry import BASE, DIAGONAL, MAGNET, RIB
 from .shell import Layer, element_matrices, laminate, stack_sections
 
+# rib part tag -> the theta_p fields of its (width, height); a family with new rib parts adds them here
+RIB_DIMENSIONS = {RIB: ("rib_width", "rib_height"), DIAGONAL: ("diagonal_width", "diagonal_height")}
+
 
 def part_sections(design, mesh):
-    """laminate() tuple per part for a design.
+    """laminate() tuple per part tag of the mesh (the rib parts: those in mesh.rib_lengths).
 
     * base: the 7075 plate, centred on the nodes (its mid-surface).
     * base+magnet: the plate with the bonded N52 array below it (perfect bond, classical lamination);
@@ -28,8 +31,8 @@ def part_sections(design, mesh):
     magnet = [Layer(-t / 2 - tm, -t / 2, mg.youngs_modulus * mg.array_modulus_factor, mg.poisson_ratio,
                     mg.density)] + base
     out = {BASE: laminate(base), MAGNET: laminate(magnet)}
-    for part, w, h in ((RIB, g.rib_width, g.rib_height), (DIAGONAL, g.diagonal_width, g.diagonal_height)):
-        L = mesh.rib_lengths[part]
+    for part, L in mesh.rib_lengths.items():
+        w, h = (getattr(g, name) for name in RIB_DIMENSIONS[part])
         shell_volume = w * (h + t / 2) * L
         true_volume = max(w * h * L - mesh.crossings[part] * h, 0.0)
         out[part] = laminate([Layer(-w / 2, w / 2, E, nu, rho * true_volume / shell_volume)])

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import RIB
 from ..io import atomic_write
 
 
@@ -21,25 +22,20 @@ def save(fig, path):
 
 
 def plot_mode_shapes(path, model, design, n=4):
-    """Vertical displacement of the base for the first n flexible modes, with the rib layout."""
+    """Vertical displacement of the base for the first n flexible modes, with the rib centre lines of the
+    design's layout (orthogonal ribs solid, diagonals dashed)."""
     plt = _pyplot()
     base = np.zeros(len(model.nodes), bool)
     base[np.unique(model.quads[model.base_quads])] = True
     xy = model.nodes[base, :2] * 1e3
     fig, axes = plt.subplots(1, n, figsize=(3.6 * n, 3.4))
-    half = design.layout.size / 2 * 1e3
-    ribs = sorted({half, *(r * 1e3 for r in design.layout.rib_lines)})
+    segments = design.layout.rib_segments(design.geometry)
     for k, ax in enumerate(np.atleast_1d(axes)):
         w = model.shapes[:, k].reshape(-1, 6)[base, 2]
         w = w / np.abs(w).max()
         ax.tricontourf(xy[:, 0], xy[:, 1], w, levels=21, cmap="RdBu_r", vmin=-1, vmax=1)
-        for r in ribs:
-            for s in (-1, 1):
-                ax.plot([-half, half], [s * r, s * r], color="k", lw=0.6)
-                ax.plot([s * r, s * r], [-half, half], color="k", lw=0.6)
-        if design.geometry.diagonal_height > 0:
-            ax.plot([-half, half], [-half, half], "k--", lw=0.6)
-            ax.plot([-half, half], [half, -half], "k--", lw=0.6)
+        for (x0, y0), (x1, y1), part in segments:
+            ax.plot([x0 * 1e3, x1 * 1e3], [y0 * 1e3, y1 * 1e3], color="k", lw=0.6, ls="-" if part == RIB else "--")
         ax.set_aspect("equal")
         ax.set_title(f"mode {k + 1}: {model.frequencies_hz[k]:.1f} Hz\n{model.descriptions[k]}", fontsize=9)
         ax.set_xlabel("x [mm]")

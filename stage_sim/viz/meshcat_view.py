@@ -22,14 +22,13 @@ import numpy as np
 from pydrake.geometry import Meshcat, MeshcatAnimation, MeshcatParams
 
 from ..errors import ModelError
+from ..geometry import PART_COLOURS  # one colour per part tag, whatever the layout family
 from ..io import write_text
 
 CLI = "<command line>"
 LOG = "<simulation log>"
 STAGE_PATH = "/stage"
 BACKGROUND = (1.0, 1.0, 1.0)  # uniform, so the stage stands out (and a test can find it)
-# part codes of ModalModel.part -> RGB: base, magnet corners, ribs, diagonal ribs
-PART_COLOURS = {0: (0.72, 0.74, 0.78), 1: (0.78, 0.16, 0.12), 2: (0.22, 0.42, 0.78), 3: (0.96, 0.56, 0.05)}
 FLEXIBLE_FRACTION = 0.05  # automatic magnification: peak flexible displacement = 5 % of the stage size
 AUTO_ROWS = 256
 MODE_AMPLITUDE = 1e-6  # m, peak displacement of mode_frames (a plausible vibration amplitude)
