@@ -18,8 +18,6 @@ PAPER = {  # paper Table 2
 }
 
 
-
-
 def _flatten(row):
     """Table 2 keys of a pipeline row: z / theta_x bandwidths and the sampling-only figures."""
     out = dict(row)
@@ -33,18 +31,38 @@ def _flatten(row):
     return out
 
 
+PAPER_MASS_CUT = 0.24  # paper Table 2: 1 - 1.68 / 2.21
+JOURNAL_MASS_CUT = 0.55  # the journal version's "more than 55 %"
+
+
+def mass_cut(pair) -> float:
+    """1 - proposed mass / baseline mass of a {"baseline": row, "proposed": row} pair."""
+    return 1 - pair["proposed"]["mass_kg"] / pair["baseline"]["mass_kg"]
+
+
 def table2_markdown(rows):
-    """Markdown Table 2 of the pipeline rows {"baseline": row, "proposed": row} beside the paper's."""
-    rows = {n: _flatten(r) for n, r in rows.items()}
-    b, p = rows["baseline"], rows["proposed"]
-    pb, pp = PAPER["baseline"], PAPER["proposed"]
-    lines = ["| | baseline (ours) | baseline (paper) | proposed (ours) | proposed (paper) |",
-             "|---|---|---|---|---|"]
+    """Markdown Table 2 of one pair of pipeline rows {"baseline": row, "proposed": row} beside the paper's."""
+    return table2_families_markdown({"ours": rows})
+
+
+def table2_families_markdown(pairs):
+    """Markdown Table 2 of {label: {"baseline": row, "proposed": row}} (one pair per layout family, side by
+    side) beside the paper's columns, and one line per pair: its mass cut and z bandwidth ratios."""
+    flat = {label: {n: _flatten(r) for n, r in pair.items()} for label, pair in pairs.items()}
+    columns = [(f"{n} ({label})", pair[n]) for label, pair in flat.items() for n in ("baseline", "proposed")]
+    lines = ["| | " + " | ".join(c for c, _ in columns) + " | baseline (paper) | proposed (paper) |",
+             "|---" * (len(columns) + 3) + "|"]
+
+    def cell(fmt, v):
+        return fmt.format(v) if v is not None else "-"
 
     def add(label, key, fmt, paper=True):
-        pbv = fmt.format(pb[key]) if paper and key in pb else "-"
-        ppv = fmt.format(pp[key]) if paper and key in pp else "-"
-        lines.append(f"| {label} | {fmt.format(b[key])} | {pbv} | {fmt.format(p[key])} | {ppv} |")
+        ours = [cell(fmt, r.get(key)) for _, r in columns]
+        theirs = [fmt.format(PAPER[n][key]) if paper and key in PAPER[n] else "-" for n in ("baseline", "proposed")]
+        lines.append(f"| {label} | " + " | ".join(ours + theirs) + " |")
+
+    def section(title):
+        lines.append(f"| *{title}* |" + " |" * (len(columns) + 2))
 
     add("stage mass [kg]", "mass_kg", "{:.3f}")
     add("first flexible mode [Hz]", "f1_hz", "{:.1f}")
@@ -54,31 +72,74 @@ def table2_markdown(rows):
     add("max sensitivity (SISO)", "max_sensitivity", "{:.2f}")
     add("MIMO sensitivity peak", "mimo_sensitivity", "{:.2f}", paper=False)
     add("acceleration capability x [m/s^2]", "acceleration_x_m_s2", "{:.1f}", paper=False)
-    lines.append("| *sampling-only timing (paper's analysis):* | | | | |")
+    section("sampling-only timing (paper's analysis):")
     add("z bandwidth, sampling only [Hz]", "z_bandwidth_sampling_only_hz", "{:.1f}", paper=False)
     add("theta_x bandwidth, sampling only [Hz]", "theta_x_bandwidth_sampling_only_hz", "{:.1f}", paper=False)
     add("MIMO sensitivity peak, sampling only", "mimo_sensitivity_sampling_only", "{:.2f}", paper=False)
-    lines.append("| *hardware timing, other channels:* | | | | |")
+    section("hardware timing, other channels:")
     for ch in ("x", "y", "theta_y", "theta_z", "q1"):
-        vb = b["bandwidth_hz"].get(ch)
-        vp = p["bandwidth_hz"].get(ch)
-        fb = f"{vb:.1f}" if vb is not None else "-"
-        fp = f"{vp:.1f}" if vp is not None else "-"
-        lines.append(f"| {ch} bandwidth [Hz] | {fb} | - | {fp} | - |")
-    red = 1 - p["mass_kg"] / b["mass_kg"]
-    lines.append("")
-    lines.append(f"Mass reduction {red * 100:.1f} % (paper 24 %); z bandwidth ratio "
-                 f"{p['z_bandwidth_hz'] / b['z_bandwidth_hz']:.2f} with the hardware timing (one sample of "
-                 f"computation delay), {p['z_bandwidth_sampling_only_hz'] / b['z_bandwidth_sampling_only_hz']:.2f} "
-                 f"with sampling only (paper 2.4).")
+        ours = [cell("{:.1f}", r["bandwidth_hz"].get(ch)) for _, r in columns]
+        lines.append(f"| {ch} bandwidth [Hz] | " + " | ".join(ours + ["-", "-"]) + " |")
+    for label, pair in flat.items():
+        b, p = pair["baseline"], pair["proposed"]
+        lines.append("")
+        lines.append(f"{'' if len(flat) == 1 else label + ': '}Mass reduction {mass_cut(pair) * 100:.1f} % "
+                     f"(paper {PAPER_MASS_CUT * 100:.0f} %); z bandwidth ratio "
+                     f"{p['z_bandwidth_hz'] / b['z_bandwidth_hz']:.2f} with the hardware timing (one sample of "
+                     f"computation delay), {p['z_bandwidth_sampling_only_hz'] / b['z_bandwidth_sampling_only_hz']:.2f} "
+                     f"with sampling only (paper 2.4).")
     return "\n".join(lines)
 
 
 def write_table2(out_dir, rows):
-    """OUT/table2.md and OUT/table2.json of the pipeline rows; returns the markdown."""
+    """OUT/table2.md and OUT/table2.json of one pair of pipeline rows; returns the markdown."""
     md = table2_markdown(rows)
     write_text(f"{out_dir}/table2.md", "# Table 2: baseline vs proposed (stage-sim)\n\n" + md + "\n")
     write_text(f"{out_dir}/table2.json", json_text(rows))
+    return md
+
+
+def bound_text(check) -> str:
+    """One paragraph on a design optimized within narrower parameter bounds that misses its frequency
+    bound (report.bound_check): how far off, and within which bounds."""
+    b = ", ".join(f"{k} [{lo * 1e3:g}, {hi * 1e3:g}] mm" for k, (lo, hi) in check["bounds_m"].items())
+    verdict = ("meets it" if check["shortfall"] <= 0 else
+               f"misses it by {check['shortfall'] * 100:.1f} % ({check['bound_hz'] - check['f1_hz']:.0f} Hz)")
+    return (f"Within {b} (file {check['file']}, the end point of `stage-sim codesign` on it), the lightest "
+            f"{check['family']} design reaching furthest towards the {check['bound_hz']:.0f} Hz bound has its first "
+            f"flexible mode at {check['f1_hz']:.1f} Hz ({check['f1_description']}) and weighs "
+            f"{check['mass_kg']:.3f} kg: it {verdict}. The {check['family']} baseline in Table 2 is the lightest "
+            f"design meeting the bound with the bounds widened to the family's limits "
+            + ", ".join(f"{k} [{lo * 1e3:g}, {hi * 1e3:g}] mm" for k, (lo, hi) in check["widened_bounds_m"].items())
+            + ".")
+
+
+def mass_cut_text(pairs) -> str:
+    """The answer to issue 10, per layout family: does the paper's mass cut come back?"""
+    paper, journal = f"{PAPER_MASS_CUT * 100:.0f} %", f"'more than {JOURNAL_MASS_CUT * 100:.0f} %'"
+    lines = []
+    for label, pair in pairs.items():
+        cut = mass_cut(pair)
+        if cut > JOURNAL_MASS_CUT:
+            verdict = f"the paper's {paper} comes back, and so does the journal version's {journal}"
+        elif cut >= PAPER_MASS_CUT:
+            verdict = f"the paper's {paper} comes back, the journal version's {journal} does not"
+        else:
+            verdict = f"neither the paper's {paper} nor the journal version's {journal} comes back"
+        lines.append(f"- {label}: baseline {pair['baseline']['mass_kg']:.3f} kg, proposed "
+                     f"{pair['proposed']['mass_kg']:.3f} kg, mass cut {cut * 100:.1f} %: {verdict}.")
+    return "\n".join(lines)
+
+
+def write_table2_families(out_dir, pairs, checks=()):
+    """OUT/table2.md and OUT/table2.json of {family: {"baseline": row, "proposed": row}}, with the mass
+    cut per family and the bound checks (report.bound_check); returns the markdown."""
+    md = "\n\n".join([table2_families_markdown(pairs), mass_cut_text(pairs), *[bound_text(c) for c in checks]])
+    write_text(f"{out_dir}/table2.md", "# Table 2 per layout family: baseline vs proposed (stage-sim)\n\n" + md + "\n")
+    data = {label: {**pair, "mass_cut": mass_cut(pair)} for label, pair in pairs.items()}
+    write_text(f"{out_dir}/table2.json", json_text({"families": data, "bound_checks": list(checks),
+                                                     "paper_mass_cut": PAPER_MASS_CUT,
+                                                     "journal_mass_cut": JOURNAL_MASS_CUT}))
     return md
 
 

@@ -1,19 +1,50 @@
-"""The main job (`make demo` = `stage-sim report`): Table 2 of the co-design's saved result, mode shapes,
-loop gains, the Diagram's picture (paper Fig. 3), step and scan scenarios for both designs, and a
+"""The main job (`make demo` = `stage-sim report`): Table 2 of the co-design's saved results for both
+layout families side by side (cross + diagonals, orthogonal rib grid; each with its own optimized
+baseline and proposed design), whether the paper's mass cut comes back in each, mode shapes, loop gains,
+the Diagram's picture (paper Fig. 3), step and scan scenarios for the cross-diagonal pair, and a
 markdown report with the figures in OUT/."""
 from __future__ import annotations
 
 import time
 from pathlib import Path
 
+import numpy as np
+
 from .config import load_design, load_hardware, load_scenario
+from .geometry import build_stage
 from .io import write_text
 from .paths import model_path, scenario_path
-from .pipeline import evaluate
-from .present import metrics_table, write_table2
+from .pipeline import evaluate, modal_model
+from .present import metrics_table, write_table2_families
 
 DESIGNS = ("baseline", "proposed")
+# layout family -> its committed (baseline, proposed) co-design results; the first pair runs the scenarios
+FAMILIES = {"cross_diagonal": ("stage_baseline.toml", "stage_proposed.toml"),
+            "orthogonal_grid": ("stage_grid_baseline.toml", "stage_grid_proposed.toml")}
+# layout family -> its baseline optimized within narrower bounds (the cross-diagonal family's 6 mm base),
+# which misses the frequency bound: how far off is reported beside the widened one of Table 2
+BOUNDED_BASELINES = {"orthogonal_grid": "stage_grid_baseline_6mm.toml"}
 SCENARIOS = ("step_move", "scan_move")
+
+
+def bound_check(design, widened) -> dict:
+    """How far an uncontrolled design's first flexible mode is from its bound omega_high (FE solve):
+    shortfall = 1 - f1 / bound (> 0: missed), with its optimization bounds and those of `widened`, the
+    design of the same family that meets the bound (m)."""
+    stage = build_stage(design)
+    model = modal_model(design, stage)
+    bound_hz = design.control.omega_high / (2 * np.pi)
+    f1 = float(model.frequencies_hz[0])
+    return {"family": design.layout.family, "file": Path(design.path).name, "bound_hz": bound_hz, "f1_hz": f1,
+            "f1_description": model.descriptions[0], "shortfall": 1 - f1 / bound_hz, "mass_kg": stage.mass,
+            "theta_p_mm": {k: v * 1e3 for k, v in zip(design.geometry.names(), design.geometry.vector())},
+            "bounds_m": _changed_bounds(design, widened), "widened_bounds_m": _changed_bounds(widened, design)}
+
+
+def _changed_bounds(design, other):
+    """{parameter: (lower, upper)} of design's optimizer bounds that differ from other's (m)."""
+    a, b = design.parameter_bounds(), other.parameter_bounds()
+    return {k: a[k] for k in a if a[k] != b[k]}
 
 
 def diagram_picture(out: Path, design, hardware, blocks) -> Path:
@@ -27,7 +58,8 @@ def diagram_picture(out: Path, design, hardware, blocks) -> Path:
 
 
 def run_report(out_dir="out", hardware_path=None, redo_codesign=False, progress=print) -> Path:
-    """The main job; redo_codesign re-optimizes both geometries first (and rewrites the model files)."""
+    """The main job; redo_codesign re-optimizes every family's pair first (and rewrites their model
+    files; the narrower-bounded baselines of BOUNDED_BASELINES are not re-run)."""
     from .control.loops import loop_gains
     from .simulate import run_scenario
     from .viz.figures import plot_loop_gains, plot_mode_shapes
@@ -36,43 +68,56 @@ def run_report(out_dir="out", hardware_path=None, redo_codesign=False, progress=
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     hardware_path = hardware_path or model_path("hardware.toml")
-    models = {n: model_path(f"stage_{n}.toml") for n in DESIGNS}
+    models = {f: dict(zip(DESIGNS, (model_path(b), model_path(p)))) for f, (b, p) in FAMILIES.items()}
     scenarios = {n: load_scenario(scenario_path(f"{n}.toml")) for n in SCENARIOS}  # validated before any work
+    designs = {f: {n: load_design(p) for n, p in pair.items()} for f, pair in models.items()}
+    bounded = {f: load_design(model_path(name)) for f, name in BOUNDED_BASELINES.items()}
     if redo_codesign:
         from .design.codesign import run_codesign
 
-        run_codesign(str(models["baseline"]), str(models["proposed"]), hardware_path, str(out), progress=progress)
+        for pair in models.values():
+            run_codesign(str(pair["baseline"]), str(pair["proposed"]), hardware_path, str(out), progress=progress)
+        designs = {f: {n: load_design(p) for n, p in pair.items()} for f, pair in models.items()}
     hardware = load_hardware(hardware_path)
-    progress("[report] Table 2 of the committed co-design result (models/stage_*.toml; "
+    progress("[report] Table 2 of the committed co-design results (models/stage_*.toml; "
              "`stage-sim codesign` re-optimizes) ...")
-    evals = {n: evaluate(load_design(p), hardware, sampling_only=True, progress=progress) for n, p in models.items()}
-    table2 = write_table2(out, {n: ev.row for n, ev in evals.items()})
+    evals = {f: {n: evaluate(d, hardware, sampling_only=True, progress=progress) for n, d in pair.items()}
+             for f, pair in designs.items()}
+    checks = [bound_check(d, designs[f]["baseline"]) for f, d in bounded.items()]
+    table2 = write_table2_families(out, {f: {n: ev.row for n, ev in pair.items()} for f, pair in evals.items()},
+                                   checks)
     lines = ["# stage-sim report", "",
              "Baseline (no flexible mode controlled, every mode above 250 Hz) vs proposed (first mode "
              "below 50 Hz and actively controlled, the others above 600 Hz), both optimized by "
-             "`stage-sim codesign` within the same five-parameter family.", "",
+             "`stage-sim codesign` within one rib-layout family: the paper's cross + frame + diagonal "
+             "ribs (`cross_diagonal`), and an orthogonal rib grid without twist stiffeners "
+             "(`orthogonal_grid`, ribs at 0, +-50, +-100 mm in x and y). Does the paper's mass cut come back "
+             "when the baseline may not use diagonal ribs?", "",
              table2.strip(), ""]
-    curves, loop_lines = [], []
-    for name, ev in evals.items():
-        plot_mode_shapes(out / f"{name}_modes.png", ev.model, ev.design)
-        omega, L, _, _ = loop_gains(ev.blocks)
-        curves.append((name, omega, L, ev.table["channels"]))
-        loop_lines.append(f"| {name} | " + "; ".join(f"{r['channel']} {r['bandwidth_hz']:.0f} Hz (Ms {r['ms']:.2f})"
-                                                       for r in ev.table["channels"])
-                          + f" | {ev.table['mimo']['mimo_ms']:.2f} |")
-        progress(f"[report] {name}: modes and loops done")
+    curves, loop_lines, shapes = [], [], []
+    for pair in evals.values():
+        for ev in pair.values():
+            name = ev.design.name
+            plot_mode_shapes(out / f"{name}_modes.png", ev.model, ev.design)
+            shapes += [f"![{name} modes]({name}_modes.png)", ""]
+            omega, L, _, _ = loop_gains(ev.blocks)
+            curves.append((name, omega, L, ev.table["channels"]))
+            loop_lines.append(f"| {name} | " + "; ".join(f"{r['channel']} {r['bandwidth_hz']:.0f} Hz (Ms {r['ms']:.2f})"
+                                                           for r in ev.table["channels"])
+                              + f" | {ev.table['mimo']['mimo_ms']:.2f} |")
+            progress(f"[report] {name}: modes and loops done")
     plot_loop_gains(out / "loops.png", curves, channels=("y", "z"))
-    svg = diagram_picture(out, evals["proposed"].design, hardware, evals["proposed"].blocks)
-    lines += ["## Mode shapes", "", "![baseline modes](baseline_modes.png)", "", "![proposed modes](proposed_modes.png)",
-              "", "## Loop gains (paper Fig. 5 style)", "", "![loop gains](loops.png)", "",
+    first = evals[next(iter(FAMILIES))]
+    svg = diagram_picture(out, first["proposed"].design, hardware, first["proposed"].blocks)
+    lines += ["## Mode shapes", "", *shapes, "## Loop gains (paper Fig. 5 style)", "", "![loop gains](loops.png)", "",
               "| design | channel bandwidths (SISO Ms) | MIMO sensitivity peak |", "|---|---|---|", *loop_lines, "",
               "## The closed-loop Diagram (paper Fig. 3)", "",
               "Named Drake systems: setpoints, modal plant, sensors, T_y, error, one controller per channel "
               "(C_x ... C_q1), feedforward sum, T_u, commutation, PA12 amplifiers, motion hold, Halbach "
               "actuators.", "", f"![diagram]({svg.name})", ""]
     for name, settings in scenarios.items():
-        results = run_scenario(settings, list(evals.values()), hardware, out, progress=progress)
-        lines += [f"## Scenario `{name}`", "", f"![{name}]({name}.png)", "", "```",
+        results = run_scenario(settings, list(first.values()), hardware, out, progress=progress)
+        lines += [f"## Scenario `{name}` ({next(iter(FAMILIES))} designs)", "", f"![{name}]({name}.png)", "", "```",
                   metrics_table(results), "```", ""]
     lines += ["Logs: `out/*_baseline.npz`, `out/*_proposed.npz` (play them with `stage-sim playback LOG`), "
               "CSV time series and `*_metrics.json` beside them.", "",

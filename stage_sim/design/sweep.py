@@ -1,4 +1,6 @@
-"""Trade-off sweep (paper Fig. 1 for real), `stage-sim sweep`: acceleration capability vs bandwidth.
+"""Trade-off sweep (paper Fig. 1 for real), `stage-sim sweep`: acceleration capability vs bandwidth,
+per rib-layout family (one baseline and one proposed design file per layout family, e.g. the
+cross-diagonal and the orthogonal-grid pair), all on one figure.
 
 Baseline family: no controlled mode, every flexible mode >= f_min, swept. Actively controlled family:
 first mode <= omega_low and controlled, every other mode >= omega_high, swept. For each point the geometry
@@ -19,7 +21,7 @@ from ..io import process_pool, write_text
 from ..pipeline import evaluate
 from ..plant import RIGID_CHANNELS
 
-FIELDS = ["family", "bound_hz", "feasible", "mass_kg", "f1_hz", "f2_hz", "acceleration_m_s2",
+FIELDS = ["layout", "family", "bound_hz", "feasible", "mass_kg", "f1_hz", "f2_hz", "acceleration_m_s2",
           "z_bandwidth_hz", "min_rigid_bandwidth_hz", "z_bandwidth_paper_timing_hz",
           "min_rigid_bandwidth_paper_timing_hz", "fe_solves", "message"]
 
@@ -35,9 +37,18 @@ def run_point(args):
     try:
         return _run_point(args)
     except Exception as exc:  # noqa: BLE001 - one bad point must not lose the others
-        family, _, _, bound_hz, _, _ = args
-        return {"family": family, "bound_hz": bound_hz, "feasible": False, "fe_solves": 0,
-                "message": f"failed: {type(exc).__name__}: {exc}", **{k: float("nan") for k in FIELDS[3:11]}}
+        family, path, _, bound_hz, _, _ = args
+        return {"layout": _layout_of(path), "family": family, "bound_hz": bound_hz, "feasible": False,
+                "fe_solves": 0, "message": f"failed: {type(exc).__name__}: {exc}",
+                **{k: float("nan") for k in FIELDS[FIELDS.index("mass_kg"):FIELDS.index("fe_solves")]}}
+
+
+def _layout_of(path):
+    """The layout family of a design file, or '?' if it cannot be read (the failure is in the message)."""
+    try:
+        return load_design(path).layout.family
+    except Exception:  # noqa: BLE001 - only a label for a failed point
+        return "?"
 
 
 def _run_point(args):
@@ -51,7 +62,7 @@ def _run_point(args):
                           max_eval=max_eval)
     design = design.with_geometry(type(design.geometry).from_vector(r.theta)).with_control(controlled_modes=n)
     ev = evaluate(design, hardware, place=True, sampling_only=True, cache=False)
-    row = {"family": family, "bound_hz": bound_hz, "feasible": r.feasible, "fe_solves": r.fe_solves,
+    row = {"layout": design.layout.family, "family": family, "bound_hz": bound_hz, "feasible": r.feasible, "fe_solves": r.fe_solves,
            "message": r.message, "mass_kg": ev.row["mass_kg"], "f1_hz": ev.row["f1_hz"], "f2_hz": ev.row["f2_hz"],
            "acceleration_m_s2": ev.row["acceleration_x_m_s2"]}
     row["z_bandwidth_hz"], row["min_rigid_bandwidth_hz"] = _bandwidths(ev.row)
@@ -59,15 +70,20 @@ def _run_point(args):
     return row
 
 
-def run_sweep(baseline_path, proposed_path, hardware_path, baseline_bounds_hz, controlled_bounds_hz,
+def run_sweep(baseline_paths, proposed_paths, hardware_path, baseline_bounds_hz, controlled_bounds_hz,
               csv_path, png_path, algorithm="LD_SLSQP", max_eval=80, workers=2, progress=print):
-    jobs = [("baseline", baseline_path, hardware_path, b, algorithm, max_eval) for b in baseline_bounds_hz]
-    jobs += [("controlled", proposed_path, hardware_path, b, algorithm, max_eval) for b in controlled_bounds_hz]
+    """Sweep every (baseline, proposed) pair of design files: one path or a list per argument, paired in
+    order (one pair per layout family). Each file sets its family, start and optimization bounds."""
+    pairs = list(zip(_paths(baseline_paths), _paths(proposed_paths), strict=True))
+    jobs = []
+    for baseline, proposed in pairs:
+        jobs += [("baseline", baseline, hardware_path, b, algorithm, max_eval) for b in baseline_bounds_hz]
+        jobs += [("controlled", proposed, hardware_path, b, algorithm, max_eval) for b in controlled_bounds_hz]
     rows = []
     with process_pool(workers) as pool:
         for row in pool.map(run_point, jobs):
-            progress(f"[sweep] {row['family']:10s} bound {row['bound_hz']:6.0f} Hz: mass {row['mass_kg']:.3f} kg, "
-                     f"f1 {row['f1_hz']:.0f} Hz, z bandwidth {row['z_bandwidth_hz']:.1f} Hz "
+            progress(f"[sweep] {row['layout']:15s} {row['family']:10s} bound {row['bound_hz']:6.0f} Hz: mass "
+                     f"{row['mass_kg']:.3f} kg, f1 {row['f1_hz']:.0f} Hz, z bandwidth {row['z_bandwidth_hz']:.1f} Hz "
                      f"({row['z_bandwidth_paper_timing_hz']:.1f} Hz sampling-only), "
                      f"{'feasible' if row['feasible'] else 'INFEASIBLE: ' + row['message']}")
             rows.append(row)
@@ -81,9 +97,19 @@ def run_sweep(baseline_path, proposed_path, hardware_path, baseline_bounds_hz, c
     return rows
 
 
+def _paths(p):
+    return [p] if isinstance(p, (str, bytes)) or hasattr(p, "__fspath__") else list(p)
+
+
+LAYOUT_COLOURS = {"cross_diagonal": ("tab:blue", "tab:red"), "orthogonal_grid": ("tab:cyan", "tab:orange")}
+FAMILY_STYLES = {"baseline": ("o", "-", "baseline: all modes above f_min"),
+                 "controlled": ("s", "--", "first mode controlled, rest above f_high")}
+
+
 def plot_tradeoff(path, rows):
     """Paper Fig. 1: acceleration capability against the frequency bound (the bandwidth it allows by the
-    paper's 5x rule) and against the tuned z bandwidth under both timings, for both families."""
+    paper's 5x rule) and against the tuned z bandwidth under both timings, for both design families of
+    every layout family (colour: layout and design family; marker and line: design family)."""
     from ..viz.figures import _pyplot, save
 
     plt = _pyplot()
@@ -91,23 +117,25 @@ def plot_tradeoff(path, rows):
     panels = ((axes[0], "bound_hz", "frequency bound [Hz] (f_min / f_high)", "design bound"),
               (axes[1], "z_bandwidth_hz", "tuned z bandwidth [Hz]", "hardware timing (1-sample delay)"),
               (axes[2], "z_bandwidth_paper_timing_hz", "tuned z bandwidth [Hz]", "sampling-only timing (paper)"))
+    layouts = list(dict.fromkeys(r["layout"] for r in rows))
     for ax, key, xlabel, title in panels:
-        for family, color, label in (("baseline", "tab:blue", "baseline: all modes above f_min"),
-                                     ("controlled", "tab:red", "first mode controlled, rest above f_high")):
-            pts = sorted((r["bound_hz"], r[key], r["acceleration_m_s2"]) for r in rows
-                         if r["family"] == family and r["feasible"])
-            if pts:
-                b, x, y = zip(*pts)
-                ax.plot(x, y, "o-", color=color, label=label)  # joined in order of the bound
-                for bi, xi, yi in pts:
-                    ax.annotate(f"{bi:.0f}", (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=7)
+        for layout in layouts:
+            for k, (family, (marker, ls, label)) in enumerate(FAMILY_STYLES.items()):
+                color = LAYOUT_COLOURS.get(layout, (None, None))[k]
+                pts = sorted((r["bound_hz"], r[key], r["acceleration_m_s2"]) for r in rows
+                             if r["layout"] == layout and r["family"] == family and r["feasible"])
+                if pts:
+                    b, x, y = zip(*pts)
+                    ax.plot(x, y, marker=marker, ls=ls, color=color, label=f"{layout}, {label}")  # bound order
+                    for bi, xi, yi in pts:
+                        ax.annotate(f"{bi:.0f}", (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=7)
         ax.set_title(title, fontsize=10)
         ax.set_xlabel(xlabel)
         ax.grid(True, alpha=0.3)
     axes[0].set_ylabel("acceleration capability x [m/s^2]")
-    axes[0].legend(fontsize=8, loc="lower left")
-    fig.suptitle("Acceleration-bandwidth trade-off (labels: frequency bound in Hz; feasible optima only)",
-                 fontsize=11)
+    axes[0].legend(fontsize=7, loc="lower left")
+    fig.suptitle("Acceleration-bandwidth trade-off per rib-layout family (labels: frequency bound in Hz; "
+                 "feasible optima only)", fontsize=11)
     save(fig, path)
 
 
@@ -116,7 +144,7 @@ def read_csv(path):
     rows = []
     with open(path, newline="") as f:
         for r in csv.DictReader(f):
-            row = {k: (v if k in ("family", "message") else (v == "True" if k == "feasible" else float(v)))
+            row = {k: (v if k in ("layout", "family", "message") else (v == "True" if k == "feasible" else float(v)))
                    for k, v in r.items()}
             rows.append(row)
     return rows

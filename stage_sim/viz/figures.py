@@ -47,10 +47,12 @@ def plot_mode_shapes(path, model, design, n=4):
 
 def plot_loop_gains(path, tables, channels=("y", "z")):
     """Bode plots of the loop gains L_k in paper Fig. 5 style: magnitude and phase per channel,
-    one line style per design (baseline dashed, proposed solid). tables: [(name, omega, L, rows)]."""
+    one line style per design (baseline dashed, proposed solid; the grid family's dotted and dash-dotted).
+    tables: [(name, omega, L, rows)]."""
     plt = _pyplot()
     fig, axes = plt.subplots(2, len(channels), figsize=(5.2 * len(channels), 6.4), sharex=True, squeeze=False)
-    styles = {"baseline": ("tab:blue", "--"), "proposed": ("tab:red", "-")}
+    styles = {"baseline": ("tab:blue", "--"), "proposed": ("tab:red", "-"),
+              "grid_baseline": ("tab:cyan", ":"), "grid_proposed": ("tab:orange", "-.")}
     for name, omega, L, rows in tables:
         color, ls = styles.get(name, (None, "-."))
         f = omega / (2 * np.pi)
