@@ -31,7 +31,7 @@ def _flatten(row):
     return out
 
 
-PAPER_MASS_CUT = 0.24  # paper Table 2: 1 - 1.68 / 2.21
+PAPER_MASS_CUT = 1 - PAPER["proposed"]["mass_kg"] / PAPER["baseline"]["mass_kg"]  # paper Table 2: 24 %
 JOURNAL_MASS_CUT = 0.55  # the journal version's "more than 55 %"
 
 
@@ -100,18 +100,21 @@ def write_table2(out_dir, rows):
 
 
 def bound_text(check) -> str:
-    """One paragraph on a design optimized within narrower parameter bounds that misses its frequency
-    bound (report.bound_check): how far off, and within which bounds."""
-    b = ", ".join(f"{k} [{lo * 1e3:g}, {hi * 1e3:g}] mm" for k, (lo, hi) in check["bounds_m"].items())
-    verdict = ("meets it" if check["shortfall"] <= 0 else
-               f"misses it by {check['shortfall'] * 100:.1f} % ({check['bound_hz'] - check['f1_hz']:.0f} Hz)")
-    return (f"Within {b} (file {check['file']}, the end point of `stage-sim codesign` on it), the lightest "
-            f"{check['family']} design reaching furthest towards the {check['bound_hz']:.0f} Hz bound has its first "
-            f"flexible mode at {check['f1_hz']:.1f} Hz ({check['f1_description']}) and weighs "
-            f"{check['mass_kg']:.3f} kg: it {verdict}. The {check['family']} baseline in Table 2 is the lightest "
-            f"design meeting the bound with the bounds widened to the family's limits "
-            + ", ".join(f"{k} [{lo * 1e3:g}, {hi * 1e3:g}] mm" for k, (lo, hi) in check["widened_bounds_m"].items())
-            + ".")
+    """One paragraph on a baseline optimized within narrower parameter bounds (report.bound_check): does
+    it meet its frequency bound, how far off, and what the widened bounds of Table 2's baseline give."""
+    def bounds(b):
+        return ", ".join(f"{k} in [{lo * 1e3:g}, {hi * 1e3:g}] mm" for k, (lo, hi) in b.items())
+
+    head = (f"{check['family']} baseline with {bounds(check['bounds_m'])} ({check['file']}, the end point of "
+            f"`stage-sim codesign` on it): first flexible mode {check['f1_hz']:.1f} Hz ({check['f1_description']}) "
+            f"at {check['mass_kg']:.3f} kg, ")
+    if check["shortfall"] <= 1e-3:  # the optimizer's constraint tolerance
+        verdict = f"so the {check['bound_hz']:.0f} Hz bound is met within these bounds"
+    else:
+        verdict = (f"{check['shortfall'] * 100:.1f} % ({check['bound_hz'] - check['f1_hz']:.0f} Hz) below the "
+                   f"{check['bound_hz']:.0f} Hz bound: no member of the family within these bounds meets it")
+    return (head + verdict + f". Table 2's {check['family']} baseline is optimized with "
+            f"{bounds(check['widened_bounds_m'])} (the family's limits): {check['widened_mass_kg']:.3f} kg.")
 
 
 def mass_cut_text(pairs) -> str:

@@ -29,8 +29,8 @@ SCENARIOS = ("step_move", "scan_move")
 
 def bound_check(design, widened) -> dict:
     """How far an uncontrolled design's first flexible mode is from its bound omega_high (FE solve):
-    shortfall = 1 - f1 / bound (> 0: missed), with its optimization bounds and those of `widened`, the
-    design of the same family that meets the bound (m)."""
+    shortfall = 1 - f1 / bound (> 0: missed), with its optimization bounds (m) and those and the mass of
+    `widened`, the pipeline Evaluation of the same family's baseline optimized within wider bounds."""
     stage = build_stage(design)
     model = modal_model(design, stage)
     bound_hz = design.control.omega_high / (2 * np.pi)
@@ -38,7 +38,8 @@ def bound_check(design, widened) -> dict:
     return {"family": design.layout.family, "file": Path(design.path).name, "bound_hz": bound_hz, "f1_hz": f1,
             "f1_description": model.descriptions[0], "shortfall": 1 - f1 / bound_hz, "mass_kg": stage.mass,
             "theta_p_mm": {k: v * 1e3 for k, v in zip(design.geometry.names(), design.geometry.vector())},
-            "bounds_m": _changed_bounds(design, widened), "widened_bounds_m": _changed_bounds(widened, design)}
+            "bounds_m": _changed_bounds(design, widened.design),
+            "widened_bounds_m": _changed_bounds(widened.design, design), "widened_mass_kg": widened.row["mass_kg"]}
 
 
 def _changed_bounds(design, other):
@@ -83,7 +84,7 @@ def run_report(out_dir="out", hardware_path=None, redo_codesign=False, progress=
              "`stage-sim codesign` re-optimizes) ...")
     evals = {f: {n: evaluate(d, hardware, sampling_only=True, progress=progress) for n, d in pair.items()}
              for f, pair in designs.items()}
-    checks = [bound_check(d, designs[f]["baseline"]) for f, d in bounded.items()]
+    checks = [bound_check(d, evals[f]["baseline"]) for f, d in bounded.items()]
     table2 = write_table2_families(out, {f: {n: ev.row for n, ev in pair.items()} for f, pair in evals.items()},
                                    checks)
     lines = ["# stage-sim report", "",

@@ -242,3 +242,19 @@ def test_codesign_both_families_coarse(file):
     assert f[0] <= c.omega_low / (2 * np.pi) * 1.005
     assert f[1] >= c.omega_high / (2 * np.pi) * 0.995
     assert stage.mass == pytest.approx(r.mass, rel=0.005)
+
+
+# ----------------------------------------------------------------------------------------------
+# the report's answer
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("baseline, proposed, verdict", [
+    (2.21, 1.68, "the paper's 24 % comes back, the journal version's 'more than 55 %' does not"),  # paper
+    (1.333, 1.315, "neither the paper's 24 % nor the journal version's 'more than 55 %' comes back"),
+    (3.0, 1.2, "the paper's 24 % comes back, and so does the journal version's 'more than 55 %'"),
+])
+def test_mass_cut_verdict(baseline, proposed, verdict):
+    """The report's sentence per family follows the measured cut (paper Table 2: 1 - 1.68 / 2.21 = 24 %)."""
+    from stage_sim.present import mass_cut_text
+
+    text = mass_cut_text({"grid": {"baseline": {"mass_kg": baseline}, "proposed": {"mass_kg": proposed}}})
+    assert f"mass cut {(1 - proposed / baseline) * 100:.1f} %: {verdict}." in text, text
