@@ -172,7 +172,8 @@ def extruded_shell(design, base_xy, base_quads, levels, rib_lines, rib_lengths, 
     base_nodes = np.zeros(len(nodes), bool)
     base_nodes[:n_base] = True
     base_quads = np.asarray(base_quads, dtype=np.int64)
-    return ShellMesh(nodes=nodes, quads=np.concatenate([base_quads, np.array(rib_quads, dtype=np.int64).reshape(-1, 4)]),
+    rib_quads = np.array(rib_quads, dtype=np.int64).reshape(-1, 4)
+    return ShellMesh(nodes=nodes, quads=np.concatenate([base_quads, rib_quads]),
                      part=np.concatenate([magnet_parts(design, base_xy, base_quads),
                                           np.array(rib_part, dtype=np.int64)]),
                      base_nodes=base_nodes, rib_lengths=rib_lengths, crossings=crossings)
@@ -343,7 +344,8 @@ def cross_diagonal_solid(design):
     g = design.geometry
     half, t = design.layout.size / 2, g.base_thickness
     lines = sorted({*design.layout.rib_lines, *(-r for r in design.layout.rib_lines)})
-    parts = [_box([-half, -half, 0.0], [half, half, t]), *rib_boxes(half, t, t + g.rib_height, g.rib_width, lines, lines)]
+    parts = [_box([-half, -half, 0.0], [half, half, t]),
+             *rib_boxes(half, t, t + g.rib_height, g.rib_width, lines, lines)]
     if g.diagonal_height > SOLID_MIN_HEIGHT:
         clip = _box([-half, -half, t - 1e-3], [half, half, t + g.diagonal_height])
         length = design.layout.size * math.sqrt(2) + 2 * g.diagonal_width

@@ -2,9 +2,6 @@
 convergence, an independent check by CalculiX, bad rib positions, and both families through eq. (1)."""
 import dataclasses
 import re
-import shutil
-import subprocess
-
 import numpy as np
 import pytest
 
@@ -108,36 +105,16 @@ def test_mesh_convergence(grid):
 # ----------------------------------------------------------------------------------------------
 # an independent check: CalculiX on the exported deck
 # ----------------------------------------------------------------------------------------------
-def _ccx_frequencies(dat):
-    """Flexible frequencies (Hz) from a CalculiX .dat eigenvalue table (6 rigid modes dropped)."""
-    out, on = [], False
-    for line in dat.read_text().splitlines():
-        if "E I G E N V A L U E" in line:
-            on = True
-        elif "P A R T I" in line:
-            on = False
-        elif on and len(line.split()) == 5 and line.split()[0].isdigit():
-            out.append(float(line.split()[3]))  # cycles/time = Hz in SI units
-    assert np.all(np.array(out[:6]) < 0.01), out[:6]
-    return np.array(out[6:])
-
-
 @pytest.mark.parametrize("which", ["hand", "baseline"])
 def test_calculix_agrees(which, tmp_path):
     """CalculiX (its S4 shells expanded to C3D8I bricks: another element family) on the deck
     fem.export.write_inp writes for our mesh: the first four flexible modes agree within 2 % (all the
     grid's quads are rectangles; the 4 % of the cross-diagonal default mesh came from its trapezoids).
     'hand' is the issue's 0.635 mm grid (77 Hz twist by hand), 'baseline' the committed grid baseline."""
-    from stage_sim.fem.export import write_inp
+    from test_export import _run_ccx  # writes the deck, runs ccx, checks the six rigid modes
 
     d = hand_design() if which == "hand" else load_design(MODELS / "stage_grid_baseline.toml")
-    ccx = shutil.which("ccx")
-    assert ccx, "CalculiX (ccx) not found: `make system-deps` installs the Debian package calculix-ccx"
-    mesh = build_shell_mesh(d)
-    write_inp(tmp_path / "grid.inp", d, mesh, 6)
-    run = subprocess.run([ccx, "-i", "grid"], cwd=tmp_path, capture_output=True, text=True, timeout=900)
-    assert run.returncode == 0, run.stdout[-2000:]
-    theirs = _ccx_frequencies(tmp_path / "grid.dat")[:4]
+    theirs = _run_ccx(tmp_path, d, 6, "grid")[:4]
     ours = modal_analysis(build_stage(d), 6).frequencies_hz[:4]
     print(f"\n{which}: CalculiX {np.round(theirs, 1)} Hz, stage-sim {np.round(ours, 1)} Hz")
     np.testing.assert_allclose(theirs, ours, rtol=0.02)

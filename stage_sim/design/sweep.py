@@ -62,8 +62,8 @@ def _run_point(args):
                           max_eval=max_eval)
     design = design.with_geometry(type(design.geometry).from_vector(r.theta)).with_control(controlled_modes=n)
     ev = evaluate(design, hardware, place=True, sampling_only=True, cache=False)
-    row = {"layout": design.layout.family, "family": family, "bound_hz": bound_hz, "feasible": r.feasible, "fe_solves": r.fe_solves,
-           "message": r.message, "mass_kg": ev.row["mass_kg"], "f1_hz": ev.row["f1_hz"], "f2_hz": ev.row["f2_hz"],
+    row = {"layout": design.layout.family, "family": family, "bound_hz": bound_hz, "feasible": r.feasible,
+           "fe_solves": r.fe_solves, "message": r.message, "mass_kg": ev.row["mass_kg"], "f1_hz": ev.row["f1_hz"], "f2_hz": ev.row["f2_hz"],
            "acceleration_m_s2": ev.row["acceleration_x_m_s2"]}
     row["z_bandwidth_hz"], row["min_rigid_bandwidth_hz"] = _bandwidths(ev.row)
     row["z_bandwidth_paper_timing_hz"], row["min_rigid_bandwidth_paper_timing_hz"] = _bandwidths(ev.row["sampling_only"])
