@@ -92,8 +92,11 @@ def run_report(out_dir="out", hardware_path=None, redo_codesign=False, progress=
              "below 50 Hz and actively controlled, the others above 600 Hz), both optimized by "
              "`stage-sim codesign` within one rib-layout family: the paper's cross + frame + diagonal "
              "ribs (`cross_diagonal`), and an orthogonal rib grid without twist stiffeners "
-             "(`orthogonal_grid`, ribs at 0, +-50, +-100 mm in x and y). Does the paper's mass cut come back "
-             "when the baseline may not use diagonal ribs?", "",
+             "(`orthogonal_grid`). Interior rib positions |x|, |y| [mm]: "
+             + "; ".join(f"{f} {[round(r * 1e3, 1) for r in pair['baseline'].layout.rib_lines]}"
+                         for f, pair in designs.items())
+             + " (and the frame). Does the paper's mass cut come back when the baseline may not use diagonal "
+             "ribs?", "",
              table2.strip(), ""]
     curves, loop_lines, shapes = [], [], []
     for pair in evals.values():
