@@ -133,7 +133,7 @@ def plot_tradeoff(path, rows):
         ax.set_xlabel(xlabel)
         ax.grid(True, alpha=0.3)
     axes[0].set_ylabel("acceleration capability x [m/s^2]")
-    axes[0].legend(fontsize=7, loc="lower left")
+    axes[0].legend(fontsize=7, loc="best")
     fig.suptitle("Acceleration-bandwidth trade-off per rib-layout family (labels: frequency bound in Hz; "
                  "feasible optima only)", fontsize=11)
     save(fig, path)
