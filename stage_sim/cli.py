@@ -17,6 +17,8 @@ from .paths import model_path
 HARDWARE = str(model_path("hardware.toml"))
 BASELINE = str(model_path("stage_baseline.toml"))
 PROPOSED = str(model_path("stage_proposed.toml"))
+GRID_BASELINE = str(model_path("stage_grid_baseline.toml"))
+GRID_PROPOSED = str(model_path("stage_grid_proposed.toml"))
 
 
 def _progress(msg):
@@ -165,11 +167,16 @@ def _precheck_designs(args, outputs):
     """Every input file and output location of a long command, validated before the first FE solve."""
     from .config import load_design, load_hardware
 
-    for path in (args.baseline, args.proposed):
+    for path in (*_listed(args.baseline), *_listed(args.proposed)):
         load_design(path)
     load_hardware(args.hardware)
     for name in outputs:
         _check_output(f"{args.out}/{name}", (), "--out")
+
+
+def _listed(value):
+    """A path option that takes one file (codesign) or one per layout family (sweep) as a list."""
+    return value if isinstance(value, list) else [value]
 
 
 def cmd_codesign(args):
@@ -199,15 +206,20 @@ def cmd_sweep(args):
         bad = [v for v in values if not 1.0 <= v <= 1e5]
         if bad:
             raise ModelError("<command line>", option, bad[0], "frequency bounds in [1, 1e5] Hz")
-    if args.workers < 1 or args.max_eval < 1:
-        raise ModelError("<command line>", "--workers/--max-eval", (args.workers, args.max_eval), "at least 1")
+    if args.max_eval < 1:
+        raise ModelError("<command line>", "--max-eval", args.max_eval, "at least 1")
+    if len(args.baseline) != len(args.proposed):
+        raise ModelError("<command line>", "--proposed", args.proposed,
+                         f"one proposed file per --baseline file ({len(args.baseline)})")
+    from .cluster import dask_client
 
-    rows = run_sweep(args.baseline, args.proposed, args.hardware, args.baseline_bounds, args.controlled_bounds,
-                     f"{args.out}/sweep.csv", f"{args.out}/sweep.png", algorithm=args.algorithm,
-                     max_eval=args.max_eval, workers=args.workers, progress=_progress)
+    with dask_client(args.scheduler, args.workers, say=_progress) as client:
+        rows = run_sweep(args.baseline, args.proposed, args.hardware, args.baseline_bounds, args.controlled_bounds,
+                         f"{args.out}/sweep.csv", f"{args.out}/sweep.png", algorithm=args.algorithm,
+                         max_eval=args.max_eval, client=client, progress=_progress)
     _progress(f"[sweep] wrote {args.out}/sweep.csv and {args.out}/sweep.png")
-    lines = ["family      bound [Hz]  mass [kg]  accel [m/s^2]  z bw [Hz]  z bw sampling-only [Hz]"]
-    lines += [f"{r['family']:10s}  {r['bound_hz']:10.0f}  {r['mass_kg']:9.3f}  {r['acceleration_m_s2']:13.1f}"
+    lines = ["layout           family      bound [Hz]  mass [kg]  accel [m/s^2]  z bw [Hz]  z bw sampling-only [Hz]"]
+    lines += [f"{r['layout']:15s}  {r['family']:10s}  {r['bound_hz']:10.0f}  {r['mass_kg']:9.3f}  {r['acceleration_m_s2']:13.1f}"
               f"  {r['z_bandwidth_hz']:9.1f}  {r['z_bandwidth_paper_timing_hz']:9.1f}"
               + ("" if r["feasible"] else "  (infeasible)") for r in rows]
     _emit(args, rows, "\n".join(lines))
@@ -542,10 +554,14 @@ def build_parser():
                        description="For each frequency bound optimize the geometry (eq. 1), place sensors, "
                                    "tune the loops, and record mass, acceleration capability and bandwidth; "
                                    "baseline family (all modes >= bound) vs actively controlled family "
-                                   "(first mode controlled, the rest >= bound). Writes OUT/sweep.csv and "
+                                   "(first mode controlled, the rest >= bound), for every rib-layout family "
+                                   "(one --baseline and one --proposed file each). Writes OUT/sweep.csv and "
                                    "OUT/sweep.png.")
-    w.add_argument("--baseline", default=BASELINE, help="baseline design file (family, start; default: the shipped one)")
-    w.add_argument("--proposed", default=PROPOSED, help="proposed design file (family, start; default: the shipped one)")
+    w.add_argument("--baseline", nargs="+", default=[BASELINE, GRID_BASELINE], metavar="TOML",
+                   help="baseline design files, one per layout family (family, start, bounds; default: the "
+                        "shipped cross_diagonal and orthogonal_grid ones)")
+    w.add_argument("--proposed", nargs="+", default=[PROPOSED, GRID_PROPOSED], metavar="TOML",
+                   help="proposed design files, paired in order with --baseline (default: the shipped ones)")
     _hardware_option(w)
     w.add_argument("--baseline-bounds", type=float, nargs="+", default=[150, 200, 250, 300, 400], metavar="HZ",
                    help="first-mode bounds of the baseline family [Hz] (default 150 200 250 300 400)")
@@ -554,7 +570,7 @@ def build_parser():
     w.add_argument("--algorithm", default="LD_SLSQP", choices=["LN_COBYLA", "LD_SLSQP"],
                    help="NLopt algorithm per point (default LD_SLSQP: fewer FE solves)")
     w.add_argument("--max-eval", type=int, default=80, help="NLopt evaluation limit per point (default 80)")
-    w.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
+    _cluster_options(w)
     w.add_argument("--out", default="out", help="output directory (default out)")
     _json_option(w)
     w.set_defaults(func=cmd_sweep)

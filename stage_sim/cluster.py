@@ -7,8 +7,8 @@ through it.
 
 The LocalCluster runs one single-threaded worker process per core, each with one BLAS thread
 (distributed.nanny.pre-spawn-environ: OMP/MKL/OPENBLAS_NUM_THREADS = 1, set before the worker starts,
-where it must be: two processes with two BLAS threads each on two cores ran the FE solves 3x slower,
-see io.process_pool). Workers of an existing cluster need stage-sim installed (the same version) and
+where it must be: two processes with two BLAS threads each on two cores ran the FE solves 3x slower).
+Workers of an existing cluster need stage-sim installed (the same version) and
 import `fn` by name. Results come back in the order of `items`, so a seeded run gives the same list
 as the serial map (client=None).
 """

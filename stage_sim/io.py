@@ -58,15 +58,3 @@ def output_set(out_dir):
             os.replace(f, out / f.name)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-
-
-def process_pool(workers):
-    """A process pool whose workers each use one BLAS thread (the workers run in parallel already;
-    2 processes x 2 BLAS threads on 2 cores ran the FE solves 3x slower)."""
-    import multiprocessing
-    import os
-    from concurrent.futures import ProcessPoolExecutor
-
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")  # inherited by the spawned workers
-    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))

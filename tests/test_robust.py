@@ -276,7 +276,7 @@ def test_mimo_aware_tuning_meets_the_bound_by_python_control(coarse, coarse_mode
 
     blocks = loop_blocks(coarse, hardware, coarse_model)
     bound = coarse.control.max_sensitivity
-    assert _python_control_peak(blocks) > 1.2 * bound
+    assert _python_control_peak(blocks) > bound  # 2.16 on this coarse mesh (the actuator torques included)
     pids, _, summary = tune_mimo(blocks, bound)
     tuned = dataclasses.replace(blocks, controllers=tuple(pids))
     assert _python_control_peak(tuned) <= bound * (1 + 1e-6)

@@ -65,7 +65,7 @@ def test_shipped_files_are_the_package_data():
     (lambda d: d["control"].update(damping_ratio=float("nan")), "control.damping_ratio", "finite"),
     (lambda d: d["arrays"][0].update(center=[0.1]), "arrays[0].center", "list of 2"),
     (lambda d: d["arrays"][1].update(thrust_axis="z"), "arrays[1].thrust_axis", "one of ['x', 'y']"),
-    (lambda d: d["layout"].update(family="honeycomb"), "layout.family", "one of ['cross_diagonal']"),
+    (lambda d: d["layout"].update(family="honeycomb"), "layout.family", "one of ['cross_diagonal', 'orthogonal_grid']"),
     (lambda d: d["sensors"][2].update(direction=[0.0, 0.0, 0.0]), "sensors[2].direction", "nonzero"),
     (lambda d: d.pop("arrays"), "arrays", "missing"),
     (lambda d: d["mesh"].update(upper_layers=True), "mesh.upper_layers", "expected an integer"),

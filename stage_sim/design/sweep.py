@@ -17,7 +17,8 @@ import io
 import numpy as np
 
 from ..config import load_design, load_hardware
-from ..io import process_pool, write_text
+from ..cluster import map_ordered
+from ..io import write_text
 from ..pipeline import evaluate
 from ..plant import RIGID_CHANNELS
 
@@ -71,22 +72,21 @@ def _run_point(args):
 
 
 def run_sweep(baseline_paths, proposed_paths, hardware_path, baseline_bounds_hz, controlled_bounds_hz,
-              csv_path, png_path, algorithm="LD_SLSQP", max_eval=80, workers=2, progress=print):
+              csv_path, png_path, algorithm="LD_SLSQP", max_eval=80, client=None, progress=print):
     """Sweep every (baseline, proposed) pair of design files: one path or a list per argument, paired in
-    order (one pair per layout family). Each file sets its family, start and optimization bounds."""
+    order (one pair per layout family). Each file sets its family, start and optimization bounds. The
+    points run on the Dask `client` (cluster.dask_client; None: one after the other here)."""
     pairs = list(zip(_paths(baseline_paths), _paths(proposed_paths), strict=True))
     jobs = []
     for baseline, proposed in pairs:
         jobs += [("baseline", baseline, hardware_path, b, algorithm, max_eval) for b in baseline_bounds_hz]
         jobs += [("controlled", proposed, hardware_path, b, algorithm, max_eval) for b in controlled_bounds_hz]
-    rows = []
-    with process_pool(workers) as pool:
-        for row in pool.map(run_point, jobs):
-            progress(f"[sweep] {row['layout']:15s} {row['family']:10s} bound {row['bound_hz']:6.0f} Hz: mass "
-                     f"{row['mass_kg']:.3f} kg, f1 {row['f1_hz']:.0f} Hz, z bandwidth {row['z_bandwidth_hz']:.1f} Hz "
-                     f"({row['z_bandwidth_paper_timing_hz']:.1f} Hz sampling-only), "
-                     f"{'feasible' if row['feasible'] else 'INFEASIBLE: ' + row['message']}")
-            rows.append(row)
+    rows = map_ordered(run_point, jobs, client, say=progress, label="sweep")
+    for row in rows:
+        progress(f"[sweep] {row['layout']:15s} {row['family']:10s} bound {row['bound_hz']:6.0f} Hz: mass "
+                 f"{row['mass_kg']:.3f} kg, f1 {row['f1_hz']:.0f} Hz, z bandwidth {row['z_bandwidth_hz']:.1f} Hz "
+                 f"({row['z_bandwidth_paper_timing_hz']:.1f} Hz sampling-only), "
+                 f"{'feasible' if row['feasible'] else 'INFEASIBLE: ' + row['message']}")
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=FIELDS)
     w.writeheader()
