@@ -62,7 +62,7 @@ def map_ordered(fn, items, client=None, shared=(), say=None, label="tasks") -> l
     items = list(items)
     say = say or (lambda msg: None)
     n, start = len(items), time.monotonic()
-    every = max(1, n // 20)
+    every = max(1, n // PROGRESS_LINES)
 
     def progress(done):
         if done % every == 0 or done == n:

@@ -27,9 +27,10 @@ import numpy as np
 from .errors import ModelError
 from .fem.calculix import CCX_TIMEOUT, FrdModes, read_frd, run_ccx
 from .fem.export import NPZ_FORMAT, deck_sections, write_inp
-from .fem.modal import RIGID_SEPARATION, ModalModel, describe_modes, rigid_body_modes
+from .fem.modal import RIGID_DOF_NAMES, RIGID_SEPARATION, ModalModel, describe_modes, rigid_body_modes
 from .geometry import build_stage
 from .instruments import array_points, sensor_points
+from .pipeline import MIN_MODES
 
 # Tolerances of the .frd import. CalculiX writes E12.5 numbers: 6 significant digits, so coordinates
 # up to 0.3 m carry up to 5e-7 m of rounding and mode values 5e-6 of their magnitude.
@@ -103,11 +104,11 @@ def frd_rigid_body(frd: FrdModes):
     (rigid-body) modes of the .frd: with Psi their mass-normalized translations at the frd nodes and R
     the exact rigid fields (x, y, z, theta_x, theta_y, theta_z about a point), R = Psi C and
     R^T M R = C^T C. ModelError when the six are not rigid-body modes (a constrained deck)."""
-    f = frd.frequencies_hz
-    if len(f) < 7 or not f[5] < np.sqrt(RIGID_SEPARATION) * f[6]:
-        raise ModelError(frd.path, "frequencies", f[:7].tolist(), "six rigid-body modes (a free-free deck) "
+    f, r = frd.frequencies_hz, len(RIGID_DOF_NAMES)
+    if len(f) < r + 1 or not f[r - 1] < np.sqrt(RIGID_SEPARATION) * f[r]:
+        raise ModelError(frd.path, "frequencies", f[:r + 1].tolist(), "six rigid-body modes (a free-free deck) "
                          f"well below the first flexible one (ratio under {np.sqrt(RIGID_SEPARATION):g})")
-    Psi = frd.displacements[:6].reshape(6, -1).T  # (3K, 6)
+    Psi = frd.displacements[:r].reshape(r, -1).T  # (3K, 6)
 
     def about(point):
         R = rigid_body_modes(frd.coordinates, point).reshape(-1, 6, 6)[:, :3].reshape(-1, 6)
@@ -138,7 +139,7 @@ def calculix_modal_model(frd: FrdModes, design, mesh) -> ModalModel:
                       descriptions=_descriptions(mesh, shapes, design.layout.size / 2))
 
 
-def calculix_model(design, stage=None, n_modes: int = 20, timeout: float = CCX_TIMEOUT, keep_frd=None) -> ModalModel:
+def calculix_model(design, stage=None, n_modes: int = MIN_MODES, timeout: float = CCX_TIMEOUT, keep_frd=None) -> ModalModel:
     """Our design solved by CalculiX: the deck of fem.export.write_inp with n_modes flexible modes, run by
     fem.calculix.run_ccx (keep_frd: where to keep its .frd), imported by calculix_modal_model."""
     stage = build_stage(design) if stage is None else stage

@@ -196,7 +196,8 @@ def draw(tolerances: Tolerances, design, seed: int, index: int) -> Perturbation:
                                    float(1.0 + st.gain * gain)))
     arrays = []
     for a in design.arrays:
-        dx, dy, tilt_x, tilt_y, yaw, remanence, gap, mass = rng.standard_normal(8)
+        draws = ("dx", "dy", "tilt_x", "tilt_y", "yaw", "remanence", "gap", "mass")
+        dx, dy, tilt_x, tilt_y, yaw, remanence, gap, mass = rng.standard_normal(len(draws))
         arrays.append(ArrayError(a.name, vector(at.position * np.array([dx, dy])),
                                  vector([at.tilt * tilt_x, at.tilt * tilt_y, at.yaw * yaw]),
                                  float(1.0 + at.remanence * remanence), float(at.gap * gap),
