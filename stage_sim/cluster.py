@@ -21,6 +21,9 @@ import time
 ONE_BLAS_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 
 
+PROGRESS_LINES = 20  # map_ordered prints about this many progress lines (every 5 %)
+
+
 @contextlib.contextmanager
 def dask_client(scheduler: str | None = None, workers: int | None = None, say=None):
     """A dask.distributed Client: connected to `scheduler` (address, e.g. tcp://10.0.0.5:8786) or to a new
