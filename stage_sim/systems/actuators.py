@@ -156,10 +156,12 @@ class _ChainStep:
     """kernels.chain_step with its constants and output buffers: (wrench, telemetry, amplifier state) of
     one period; an array off the force map raises OutsideForceMap naming it and the time."""
 
-    def __init__(self, model):
+    def __init__(self, model, telemetry=None):
+        """telemetry: optional buffer (view) the step writes its telemetry into."""
         self.model = model
         self.args = model.kernel_args()
-        self.out = (np.empty(model.n_wrench), np.empty(model.n_wrench + 3 * model.n_phases), np.empty(2 * model.n_phases))
+        tel = np.empty(model.n_wrench + 3 * model.n_phases) if telemetry is None else telemetry
+        self.out = (np.empty(model.n_wrench), tel, np.empty(2 * model.n_phases))
 
     def __call__(self, force, motion, amp, t):
         off = chain_step(force, motion, amp, *self.out, *self.args)
@@ -239,9 +241,9 @@ class SensorActuatorChain(_Discrete):
         self._sensors = (sensors.noise_rms, sensors.low, sensors.high, sensors.resolution)
         self._noise, self._dt = np.asarray(noise, float), blocks.dt
         self._motion = slice(ns, ns + n_arr)
-        self._skip = ns  # the setpoints' noise part is not logged
-        self._step = _ChainStep(self.model)
-        self._m = np.empty(ns)
+        self._tel = np.empty(ns + 2 * nc + self.model.n_wrench + 3 * self.model.n_phases)  # the logged row
+        self._m, self._sp = self._tel[:ns], self._tel[ns:ns + 2 * nc]  # views: written in place each period
+        self._step = _ChainStep(self.model, self._tel[ns + 2 * nc:])
 
     def _update(self, context, state):
         g = self._groups
@@ -251,9 +253,10 @@ class SensorActuatorChain(_Discrete):
         t = context.get_time()
         k = min(int(round(t / self._dt)) + 1, len(self._noise) - 1)
         predicted_readout(outputs, held, *self._readout, self._noise[k], *self._sensors, self._m)
-        w, tel, new = self._step(force, outputs[self._motion], amp, t)
+        self._sp[:] = setpoints[len(self._m):]  # reference and feedforward (the noise part is not logged)
+        w, _, new = self._step(force, outputs[self._motion], amp, t)
         state.set_value(g["wrench"], w)
-        state.set_value(g["telemetry"], np.concatenate((self._m, setpoints[self._skip:], tel)))
+        state.set_value(g["telemetry"], self._tel)
         state.set_value(g["measurements"], self._m)
         state.set_value(g["amplifier"], new)
 
