@@ -21,7 +21,7 @@ import time
 ONE_BLAS_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 
 
-PROGRESS_LINES = 20  # map_ordered prints about this many progress lines (every 5 %)
+PROGRESS_PERCENT = 5  # map_ordered prints a progress line about every this many percent of the items
 
 
 @contextlib.contextmanager
@@ -65,7 +65,7 @@ def map_ordered(fn, items, client=None, shared=(), say=None, label="tasks") -> l
     items = list(items)
     say = say or (lambda msg: None)
     n, start = len(items), time.monotonic()
-    every = max(1, n // PROGRESS_LINES)
+    every = max(1, n * PROGRESS_PERCENT // 100)
 
     def progress(done):
         if done % every == 0 or done == n:
