@@ -126,7 +126,8 @@ def build_closed_loop(design, hardware, scenario: Scenario, blocks):
     info["log_layout"] names, per logger, its signal groups and their column names in order (groups:
     sensor_readings, array_motion, modal_coordinates, measurements, reference, feedforward, forces (the
     actuators' wrench) and, with nonlinear actuators, currents, voltages, saturated). info also carries the
-    blocks, the profile and the systems whose contexts a caller sets (initial states).
+    blocks, the profile, the setpoint tracks ("reference", "feedforward": (T, n_c)) and the systems
+    whose contexts a caller sets (initial states).
     Structures: "blocks" (Fig. 3, named systems; loggers plant, controller_input, actuator); "fused" with
     nonlinear actuators (C++ plant and controller, one Python block: sensors + actuators; loggers plant,
     loop); "fused" linear (the whole loop as one C++ AffineSystem, control.loops closed_loop_system; one
@@ -141,8 +142,8 @@ def build_closed_loop(design, hardware, scenario: Scenario, blocks):
     T = profile.position.shape[0]
     w = np.random.default_rng(scenario.seed).standard_normal((T, n_s)) if scenario.noise else np.zeros((T, n_s))
     b = DiagramBuilder()
-    sp = blocks_lib.setpoints(profile.times, w, measured_reference(blocks, profile), feedforward(blocks, profile),
-                              b, nest=not fused)
+    reference, ff = measured_reference(blocks, profile), feedforward(blocks, profile)
+    sp = blocks_lib.setpoints(profile.times, w, reference, ff, b, nest=not fused)
     groups = blocks_lib.plant_output_groups(blocks)
     plant_layout = list(groups.items())
     inputs_layout = [("measurements", sensors.names), ("reference", tuple(f"reference.{c}" for c in blocks.channels)),
@@ -155,7 +156,7 @@ def build_closed_loop(design, hardware, scenario: Scenario, blocks):
         act_layout += [(g, act_names[n_w + i * n_p:n_w + (i + 1) * n_p]) for i, g in enumerate(("currents", "voltages", "saturated"))]
     period = scenario.log_every * blocks.dt
     info = {"blocks": blocks, "profile": profile, "sensors": sensors, "linear": linear, "log_every": scenario.log_every,
-            "motion_holds": [], "controllers": [], "actuators": {}}
+            "reference": reference, "feedforward": ff, "motion_holds": [], "controllers": [], "actuators": {}}
 
     if fused and linear:
         loop = blocks_lib.closed_loop(blocks, sensors.noise_rms, b, disturbance=scenario.disturbance is not None)

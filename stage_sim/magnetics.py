@@ -251,11 +251,6 @@ def actuator_forces(gamma, currents):
     return np.einsum("...fp,...p->...f", gamma, currents)
 
 
-def back_emf(gamma, velocity):
-    """Phase back-EMF (..., 3) = Gamma^T v by reciprocity; v = [thrust-axis, vertical] velocity (m/s)."""
-    return np.einsum("...fp,...f->...p", gamma, velocity)
-
-
 def commutate(motor, force, position, gap):
     """Phase currents (..., 3) for the desired [thrust, vertical] force (..., 2): inverse Park transform.
 

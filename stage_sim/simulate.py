@@ -17,7 +17,7 @@ import numpy as np
 from pydrake.systems.analysis import Simulator, SimulatorStatus
 from pydrake.systems.framework import EventStatus
 
-from .diagram import Scenario, build_closed_loop, feedforward, measured_reference
+from .diagram import Scenario, build_closed_loop
 from .errors import ModelError, SimulationError
 
 # |true tracking error| beyond which a loop counts as unstable: translations (m), rotations (rad), and the
@@ -135,7 +135,7 @@ def _initialize(context, info, scenario):
     """Start at the closed-loop equilibrium of the initial setpoint (levitating, statically deformed),
     plus the scenario's optional plant-state offset."""
     blocks, profile = info["blocks"], info["profile"]
-    x_p, x_a, x_c = blocks.equilibrium(profile.position[0], feedforward(blocks, profile)[0])
+    x_p, x_a, x_c = blocks.equilibrium(profile.position[0], info["feedforward"][0])
     if scenario.initial_offset:
         off = np.asarray(scenario.initial_offset, float)
         x_p = x_p.copy()
@@ -165,7 +165,7 @@ def _initialize(context, info, scenario):
             acts[name].set_steady_state(acts[name].GetMyMutableContextFromRoot(context), forces, motion)
     if "chain" in acts and hasattr(acts["chain"], "set_readout"):
         acts["chain"].set_readout(acts["chain"].GetMyMutableContextFromRoot(context), cp.C_sensors @ x_p,
-                                  measured_reference(blocks, profile)[0], feedforward(blocks, profile)[0])
+                                  info["reference"][0], info["feedforward"][0])
 
 
 def _divergence(eta, reference, blocks):
