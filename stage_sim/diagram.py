@@ -33,6 +33,7 @@ from .setpoints import Profile
 from .systems import loop as blocks_lib
 
 ACTUATOR_MODES = ("nonlinear", "linear")
+FAST_BATCH = 10  # controller periods per Python callback on the nonlinear fast path (~5 us of call overhead each)
 STRUCTURES = ("blocks", "fused")
 
 
@@ -122,16 +123,25 @@ def _check(design, hardware, scenario):
 def build_closed_loop(design, hardware, scenario: Scenario, blocks):
     """(diagram, logs, info): the closed loop of tuned `blocks` (control.loops.LoopBlocks) for a scenario.
 
-    logs maps logger names to VectorLogSinks, logged every `scenario.log_every` controller periods;
+    logs maps logger names to VectorLogSinks. Loggers run at the period of the system they log (a
+    logger at a multiple of the controller period would meet the updates at times that differ by
+    round-off and log some samples one period late); `scenario.log_every` decimates: the nonlinear fast
+    path stores only every log_every-th row, the other paths are decimated after the run
+    (simulate.run).
     info["log_layout"] names, per logger, its signal groups and their column names in order (groups:
     sensor_readings, array_motion, modal_coordinates, measurements, reference, feedforward, forces (the
     actuators' wrench) and, with nonlinear actuators, currents, voltages, saturated). info also carries the
     blocks, the profile, the setpoint tracks ("reference", "feedforward": (T, n_c)) and the systems
     whose contexts a caller sets (initial states).
-    Structures: "blocks" (Fig. 3, named systems; loggers plant, controller_input, actuator); "fused" with
-    nonlinear actuators (C++ plant and controller, one Python block: sensors + actuators; loggers plant,
-    loop); "fused" linear (the whole loop as one C++ AffineSystem, control.loops closed_loop_system; one
-    logger).
+    Structures: "blocks" (Fig. 3, named systems; loggers plant, controller_input, actuator); "fused" (the
+    whole loop as one system with one logger "loop" of its state: with nonlinear actuators one Python
+    block, systems.actuators.NonlinearLoop; linear, C++ primitives, systems.loop.closed_loop). On the
+    fused path the logged rows are states; info["log_map"]["loop"] = (M, N, rows per entry, periods
+    between rows) gives the named signals M row + N tracks, info["tracks"] (T, .) = [unit noise,
+    reference, feedforward, disturbance wrench (nonlinear always, linear when there is one)] at the
+    sample times (simulate._unpack); info["initial_state"](x_p, x_a, x_c) lists the loop's state groups
+    at the equilibrium (x_p, x_a, x_c) of LoopBlocks.equilibrium; info["periods_per_update"] is the
+    period of its updates and logger.
     """
     _check(design, hardware, scenario)
     profile = scenario.profile or hold_profile(blocks, scenario.duration)
@@ -143,7 +153,6 @@ def build_closed_loop(design, hardware, scenario: Scenario, blocks):
     w = np.random.default_rng(scenario.seed).standard_normal((T, n_s)) if scenario.noise else np.zeros((T, n_s))
     b = DiagramBuilder()
     reference, ff = measured_reference(blocks, profile), feedforward(blocks, profile)
-    sp = blocks_lib.setpoints(profile.times, w, reference, ff, b, nest=not fused)
     groups = blocks_lib.plant_output_groups(blocks)
     plant_layout = list(groups.items())
     inputs_layout = [("measurements", sensors.names), ("reference", tuple(f"reference.{c}" for c in blocks.channels)),
@@ -154,55 +163,65 @@ def build_closed_loop(design, hardware, scenario: Scenario, blocks):
     if not linear:
         n_p = (len(act_names) - n_w) // 3
         act_layout += [(g, act_names[n_w + i * n_p:n_w + (i + 1) * n_p]) for i, g in enumerate(("currents", "voltages", "saturated"))]
-    period = scenario.log_every * blocks.dt
     info = {"blocks": blocks, "profile": profile, "sensors": sensors, "linear": linear, "log_every": scenario.log_every,
             "reference": reference, "feedforward": ff, "motion_holds": [], "controllers": [], "actuators": {}}
 
-    if fused and linear:
-        loop = blocks_lib.closed_loop(blocks, sensors.noise_rms, b, disturbance=scenario.disturbance is not None)
-        b.Connect(sp.GetOutputPort("all"), loop.GetInputPort("setpoints"))
-        if scenario.disturbance is not None:
-            b.Connect(_disturbance_source(b, design, scenario.disturbance, profile, blocks.n_f),
-                      loop.GetInputPort("disturbance"))
-        logs = {"loop": LogVectorOutput(loop.GetOutputPort("outputs"), b, period)}
-        info.update(plant=loop.GetSubsystemByName("dynamics"), closed_loop=True,
-                    log_layout={"loop": plant_layout + inputs_layout + act_layout})
-    else:
-        plant = blocks_lib.modal_plant(blocks, b, nest=not fused)
-        if fused:
-            wrench, command, logs = _fused_nonlinear(b, design, hardware, blocks, plant, sp, readout, w, info)
-            info["log_layout"] = {"plant": plant_layout, "loop": inputs_layout + act_layout}
+    dist = None if scenario.disturbance is None else _disturbance_track(design, scenario.disturbance, profile, blocks.n_f)
+    if fused:  # the whole loop as one system, its state logged; the named signals = M state + N tracks
+        if dist is None and not linear:  # the Python loop always takes a disturbance track
+            dist = np.zeros((T, blocks.plant.plant.B_wrench.shape[1]))
+        info["tracks"] = np.hstack([w, reference, ff] + ([] if dist is None else [dist]))
+        if linear:
+            loop = blocks_lib.closed_loop(blocks, sensors.noise_rms, b, disturbance=dist is not None)
+            sp = blocks_lib.setpoints(profile.times, w, reference, ff, b, nest=False)
+            b.Connect(sp.GetOutputPort("all"), loop.GetInputPort("setpoints"))
+            if dist is not None:
+                b.Connect(_track_source(b, profile.times, dist), loop.GetInputPort("disturbance"))
+            state, info["plant"] = loop.GetOutputPort("state"), loop.GetSubsystemByName("state")
+            info["log_map"] = {"loop": loop.log_map + (1, 1)}
+            info["initial_state"] = lambda x_p, x_a, x_c: [np.concatenate([x_p, x_a, x_c])]
+            info["periods_per_update"] = 1
         else:
-            command, logs = _structured_loop(b, design, hardware, blocks, plant, sp, readout, linear, info)
-            wrench = logs.pop("wrench")
-            info["log_layout"] = {"plant": plant_layout, "controller_input": inputs_layout, "actuator": act_layout}
-        if scenario.disturbance is not None:
-            wrench = _add_disturbance(b, wrench, _disturbance_source(b, design, scenario.disturbance, profile, blocks.n_f))
+            state = _fused_nonlinear(b, design, hardware, blocks, readout, info, scenario.log_every)
+        logs = {"loop": LogVectorOutput(state, b, info["periods_per_update"] * blocks.dt)}
+        info.update(closed_loop=True, log_layout={"loop": plant_layout + inputs_layout + act_layout})
+    else:
+        sp = blocks_lib.setpoints(profile.times, w, reference, ff, b)
+        plant = blocks_lib.modal_plant(blocks, b)
+        command, logs = _structured_loop(b, design, hardware, blocks, plant, sp, readout, linear, info)
+        wrench = logs.pop("wrench")
+        info["log_layout"] = {"plant": plant_layout, "controller_input": inputs_layout, "actuator": act_layout}
+        if dist is not None:
+            wrench = _add_disturbance(b, wrench, _track_source(b, profile.times, dist))
         b.Connect(wrench, plant.GetInputPort("wrench"))
-        logs = {name: LogVectorOutput(port, b, period) for name, port in logs.items()}
+        logs = {name: LogVectorOutput(port, b, blocks.dt) for name, port in logs.items()}
         info.update(plant=plant.GetSubsystemByName("modal_dynamics"), closed_loop=False)
     diagram = b.Build()
     diagram.set_name(f"stage_{design.name}_{scenario.name}")
     return diagram, logs, info
 
 
-def _fused_nonlinear(b, design, hardware, blocks, plant, sp, sensors, w, info):
-    """Fast path, nonlinear actuators: C++ plant and fused controller (T_y, SISO bank, T_u in one
-    LinearSystem), one Python block (systems.actuators.SensorActuatorChain: read-out + actuators)."""
-    from .systems.actuators import SensorActuatorChain
+def _fused_nonlinear(b, design, hardware, blocks, sensors, info, every):
+    """Fast path, nonlinear actuators: the whole loop as one Python block "loop.dynamics"
+    (systems.actuators.NonlinearLoop: plant, read-out, controllers, actuator chain), FAST_BATCH periods
+    (rounded up to a multiple of `every`) per update; its logged-rows port."""
+    from .systems.actuators import NonlinearLoop
 
-    ctrl = blocks_lib.fused_controller(blocks, b)
-    chain = b.AddSystem(SensorActuatorChain(design, hardware, blocks, sensors, w))
-    chain.set_name("sensors_actuators")
-    b.Connect(chain.GetOutputPort("measurements"), ctrl.GetInputPort("measurements"))
-    b.Connect(sp.GetOutputPort("all"), ctrl.GetInputPort("setpoints"))
-    b.Connect(sp.GetOutputPort("all"), chain.GetInputPort("setpoints"))
-    b.Connect(ctrl.GetOutputPort("force_command"), chain.GetInputPort("force_command"))
-    b.Connect(plant.GetOutputPort("outputs"), chain.GetInputPort("plant_outputs"))
-    info["controllers"] = [ctrl.GetSubsystemByName("decoupling_bank_recoupling")]
-    info["actuators"] = {"chain": chain}
-    return chain.GetOutputPort("wrench"), ctrl.GetOutputPort("force_command"), {
-        "plant": plant.GetOutputPort("outputs"), "loop": chain.GetOutputPort("telemetry")}
+    n_s, n_c = blocks.n_s, blocks.n_c
+    tracks = info["tracks"]
+    names = ("noise", "reference", "feedforward", "disturbance")
+    cuts = np.cumsum([0, n_s, n_c, n_c, tracks.shape[1] - n_s - 2 * n_c])
+    batch = every * -(-FAST_BATCH // every)
+    loop = b.AddSystem(NonlinearLoop(design, hardware, blocks, sensors,
+                                     {k: tracks[:, cuts[i]:cuts[i + 1]] for i, k in enumerate(names)}, batch, every))
+    loop.set_name("loop.dynamics")
+    cp = blocks.plant.plant
+    outputs = np.vstack([cp.C_sensors, cp.C_arrays, cp.C_modal])
+    info.update(plant=loop, actuators={"loop": loop}, periods_per_update=batch,
+                log_map={"loop": loop.log_map(tracks.shape[1], n_s + np.arange(2 * n_c), outputs)
+                                  + (loop.rows_per_update, every)},
+                initial_state=lambda x_p, x_a, x_c: loop.initial_state(x_p, x_c, blocks.actuator_bank()[2] @ x_a))
+    return loop.GetOutputPort("rows")
 
 
 def _structured_loop(b, design, hardware, blocks, plant, sp, sensors, linear, info):
@@ -293,21 +312,25 @@ def _structured_actuators(b, design, hardware, command, motion, dt):
             [hold])
 
 
-def _disturbance_source(b, design, disturbance, profile, n_f):
-    """Output port of a sampled external force-channel disturbance as a wrench (6A): each channel's force
-    along its axis at the array centre (instruments.channel_wrench); a TrajectorySource, first-order hold."""
+def _disturbance_track(design, disturbance, profile, n_f):
+    """(T, 6A) wrench of a sampled external force-channel disturbance: each channel's force along its axis
+    at the array centre (instruments.channel_wrench), at the profile's sample times."""
+    from .instruments import channel_wrench
+
+    values = np.array([np.broadcast_to(np.asarray(disturbance(ti), float), (n_f,)) for ti in profile.times])
+    if not np.all(np.isfinite(values)):
+        raise ModelError("<scenario>", "disturbance", "non-finite", "the disturbance must return finite forces (N)")
+    return values @ channel_wrench(design).T
+
+
+def _track_source(b, times, values):
+    """Output port of a C++ TrajectorySource (first-order hold) of (T, n) samples at `times`."""
     from pydrake.systems.primitives import TrajectorySource
     from pydrake.trajectories import PiecewisePolynomial
 
-    from .instruments import channel_wrench
-
-    t = profile.times
-    values = np.array([np.broadcast_to(np.asarray(disturbance(ti), float), (n_f,)) for ti in t])
-    if not np.all(np.isfinite(values)):
-        raise ModelError("<scenario>", "disturbance", "non-finite", "the disturbance must return finite forces (N)")
-    if len(t) < 2:
-        t, values = np.array([0.0, 1.0]), np.vstack([values, values])
-    src = b.AddSystem(TrajectorySource(PiecewisePolynomial.FirstOrderHold(t, (values @ channel_wrench(design).T).T)))
+    if len(times) < 2:
+        times, values = np.array([0.0, 1.0]), np.vstack([values, values])
+    src = b.AddSystem(TrajectorySource(PiecewisePolynomial.FirstOrderHold(times, values.T)))
     src.set_name("disturbance")
     return src.get_output_port(0)
 

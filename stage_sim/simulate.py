@@ -3,9 +3,10 @@
     log = run(design, hardware, Scenario("hold", 0.05), blocks)
     log["forces"]["array_1.force_z"], log["measurements"]["z1"], log["currents"]["array_2.phase_B.current"]
 
-A diverging run stops early and names the channel: every controller period a cheap monitor watches
-the plant state for blow-up (the modal coordinates' norm beyond 1 m, or not finite), and every `CHECK_PERIOD`
-each channel is checked in its own units against DIVERGENCE_LIMITS; nothing is written for such a run.
+A diverging run stops early and names the channel: every `CHECK_PERIOD` (50 controller periods) the
+plant state is checked for blow-up (the modal coordinates' norm beyond 1 m, or not finite) and each
+channel in its own units against DIVERGENCE_LIMITS; nothing is written for such a run. (No per-step
+monitor: it would be a second Python callback per period.)
 """
 from __future__ import annotations
 
@@ -14,8 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from pydrake.systems.analysis import Simulator, SimulatorStatus
-from pydrake.systems.framework import EventStatus
+from pydrake.systems.analysis import Simulator
 
 from .diagram import Scenario, build_closed_loop
 from .errors import ModelError, SimulationError
@@ -120,6 +120,26 @@ class SimulationLog:
         return self.controller_reference - self.measured_readings @ self.info["blocks"].T_y.T
 
 
+def _unpack(raw, info, duration):
+    """(rows per logger, times): one row per logged sample k (k % log_every == 0, k dt <= duration).
+    A logger in info["log_map"] (M, N, R, spacing) logs R rows per entry, `spacing` periods apart (the
+    first entry's last row is the initial sample), each row r a state whose named signals are
+    M r + N tracks at its sample; the others log one row per period."""
+    dt, every = info["blocks"].dt, info["log_every"]
+    maps = info.get("log_map", {})
+    for logger, data in raw.items():
+        M, N, R, spacing = maps.get(logger, (None, None, 1, 1))
+        width = data.shape[1] // R
+        rows = np.vstack([data[:1, -width:], data[1:].reshape(-1, width)])
+        k = np.arange(len(rows)) * spacing
+        keep = (k % every == 0) & (k * dt <= duration + 1e-9 * dt)
+        rows, k = rows[keep], k[keep]
+        if M is not None:
+            rows = rows @ M.T + info["tracks"][np.minimum(k, len(info["tracks"]) - 1)] @ N.T
+        raw[logger] = rows
+    return raw, k * dt
+
+
 def _groups(raw, info):
     """Named signal groups from the raw logs (info["log_layout"]: per logger, its groups and their names)."""
     out = {}
@@ -141,8 +161,9 @@ def _initialize(context, info, scenario):
         x_p = x_p.copy()
         x_p[:len(off)] += off
     plant_context = info["plant"].GetMyMutableContextFromRoot(context)
-    if info["closed_loop"]:  # the all-linear fast path: one state [plant, actuators, controllers]
-        plant_context.SetDiscreteState(np.concatenate([x_p, x_a, x_c]))
+    if info["closed_loop"]:  # the fast path: one system, its state groups
+        for group, value in enumerate(info["initial_state"](x_p, x_a, x_c)):
+            plant_context.SetDiscreteState(group, value)
         return
     plant_context.SetDiscreteState(x_p)
     i = 0
@@ -160,12 +181,7 @@ def _initialize(context, info, scenario):
         acts["actuators"].GetMyMutableContextFromRoot(context).SetDiscreteState(x_a)
         return
     forces = blocks.actuator_bank()[2] @ x_a  # D = 0 with one sample of delay
-    for name in ("chain", "pa12"):  # commutated at the initial array positions
-        if name in acts:
-            acts[name].set_steady_state(acts[name].GetMyMutableContextFromRoot(context), forces, motion)
-    if "chain" in acts and hasattr(acts["chain"], "set_readout"):
-        acts["chain"].set_readout(acts["chain"].GetMyMutableContextFromRoot(context), cp.C_sensors @ x_p,
-                                  info["reference"][0], info["feedforward"][0])
+    acts["pa12"].set_steady_state(acts["pa12"].GetMyMutableContextFromRoot(context), forces, motion)
 
 
 def _divergence(eta, reference, blocks):
@@ -243,20 +259,8 @@ def run(design, hardware, scenario: Scenario, blocks, progress=None) -> Simulati
     sim = Simulator(diagram)
     context = sim.get_mutable_context()
     _initialize(context, info, scenario)
-    plant_state = info["plant"].GetMyContextFromRoot(context).get_discrete_state_vector()
+    plant_state = info["plant"].GetMyContextFromRoot(context).get_discrete_state(0)  # starts with x_p
     ne = blocks.plant.plant.n_eta
-    ok = EventStatus.Succeeded()
-    plant_sys = info["plant"]
-
-    limit2 = BLOW_UP ** 2
-
-    def monitor(root_context):  # every step: keep it to one dot product (~1.5 us; numpy ufuncs cost ~8 us)
-        x = plant_state.value()[:ne]
-        if x.dot(x) < limit2:  # also False for NaN
-            return ok
-        return EventStatus.ReachedTermination(plant_sys, "diverged")
-
-    sim.set_monitor(monitor)
     sim.Initialize()
     profile = info["profile"]
     t_first = time.perf_counter()
@@ -264,35 +268,32 @@ def run(design, hardware, scenario: Scenario, blocks, progress=None) -> Simulati
     first_step = time.perf_counter() - t_first
     t0 = time.perf_counter()
     t = blocks.dt
-    while t < scenario.duration - 1e-12:
-        t = min(t + CHECK_PERIOD, scenario.duration)
-        status = sim.AdvanceTo(t)
-        stopped = status.reason() == SimulatorStatus.ReturnReason.kReachedTerminationCondition
-        now = status.return_time() if stopped else t
-        k = min(int(round(now / blocks.dt)), len(profile.position) - 1)
+    step = info.get("periods_per_update", 1)  # the fast path's state moves this many periods at a time
+    end = -(-int(round(scenario.duration / blocks.dt)) // step) * step * blocks.dt
+    while t < end - 1e-12:  # no per-step monitor: it would be a second Python callback
+        t = min(t + CHECK_PERIOD, end)
+        sim.AdvanceTo(t)
+        k = min(int(round(t / blocks.dt)) // step * step, len(profile.position) - 1)
         ref = np.zeros(6)
         ref[:min(6, blocks.n_c)] = profile.position[k, :6]
-        bad = _divergence(plant_state.value()[:ne], ref, blocks)
-        if bad is None and stopped:
-            bad = ("modal coordinates (norm)", float(np.linalg.norm(plant_state.value()[:ne])), BLOW_UP,
-                   "(m, rad or modal)")
+        eta = plant_state.value()[:ne]
+        bad = _divergence(eta, ref, blocks)
+        norm = float(np.linalg.norm(eta))
+        if bad is None and not norm < BLOW_UP:  # also for NaN
+            bad = ("modal coordinates (norm)", norm, BLOW_UP, "(m, rad or modal)")
         if bad is not None:
             name, value, limit, unit = bad
             raise SimulationError(
-                f"{scenario.name} on {design.name}: unstable at t = {now:.4f} s: '{name}' is {value:.3g} {unit} "
+                f"{scenario.name} on {design.name}: unstable at t = {t:.4f} s: '{name}' is {value:.3g} {unit} "
                 f"from its setpoint (limit {limit:g} {unit}); no results written")
         if progress:
             progress(t, scenario.duration)
     wall = time.perf_counter() - t0
-    raw = {}
-    times = None
-    for name, sink in logs.items():
-        log = sink.FindLog(sim.get_context())
-        raw[name] = log.data().T.copy()
-        times = log.sample_times().copy()
+    raw = {name: sink.FindLog(sim.get_context()).data().T.copy() for name, sink in logs.items()}
     for name, arr in raw.items():
         if not np.all(np.isfinite(arr)):
             raise SimulationError(f"{scenario.name} on {design.name}: non-finite values in '{name}'")
+    raw, times = _unpack(raw, info, scenario.duration)
     groups = _groups(raw, info)
     collisions, travel = envelope(design, hardware, times, groups["array_motion"].data)
     if collisions:
@@ -302,7 +303,7 @@ def run(design, hardware, scenario: Scenario, blocks, progress=None) -> Simulati
     return SimulationLog(design.path, scenario.name, blocks.channels, times, groups, wall,
                          {"profile": profile, "blocks": blocks, "sensors": info["sensors"], "diagram": diagram,
                           "log_every": info["log_every"],
-                          "first_step_s": first_step, "simulated_s": scenario.duration - blocks.dt,
+                          "first_step_s": first_step, "simulated_s": end - blocks.dt,
                           "outside_travel": travel})
 
 

@@ -84,6 +84,38 @@ def test_structured_diagram_equals_fused_fast_path(proposed_design, hardware, pr
         assert np.abs(other.data - sig.data).max() < 1e-9 * scale, group
 
 
+def test_fast_path_equals_structured_diagram_moving_noisy_decimated(proposed_design, hardware, proposed_blocks):
+    """The nonlinear fast path (whole loop in one block, several periods per update, logged rows unpacked
+    afterwards) on a run that exercises what a hold does not: a 20 um x move (reference and feedforward
+    change every period), sensor noise on, an external force from 5 ms and logging every 3rd period over
+    a duration that is not a whole number of the fast path's updates. Every logged signal equals the
+    structured Diagram's to 1e-9 of its peak at the same sample times (quantization off: it would turn
+    round-off into level flips)."""
+    from stage_sim.setpoints import build_profile, move_velocity
+
+    dt = proposed_blocks.dt
+    vel = move_velocity(2e-5, 0.01, 2.0, 2000.0, 1e6, dt)
+    profile = build_profile(proposed_blocks.n_c, dt, 0.0237, [(0, 0.002, vel)])
+    idx = proposed_blocks.force_names.index("array_2.vertical")
+
+    def push(t):
+        f = np.zeros(proposed_blocks.n_f)
+        f[idx] = 0.5 if t >= 0.005 else 0.0
+        return f
+
+    logs = {st: run(proposed_design, hardware, Scenario("move", 0.0237, profile=profile, quantization=False,
+                                                      disturbance=push, log_every=3, structure=st), proposed_blocks)
+            for st in ("blocks", "fused")}
+    np.testing.assert_allclose(logs["fused"].t, logs["blocks"].t, rtol=0, atol=1e-12)
+    assert len(logs["fused"].t) == int(round(0.0237 / dt)) // 3 + 1
+    assert np.ptp(logs["fused"]["reference"].data[:, 0]) > 1e-5  # the move is in the run
+    for group, sig in logs["fused"].signals.items():
+        other = logs["blocks"][group]
+        assert other.names == sig.names
+        scale = np.abs(sig.data).max() + 1e-30
+        assert np.abs(other.data - sig.data).max() < 1e-9 * scale, group
+
+
 def test_structured_diagram_has_the_named_blocks_of_fig3(proposed_design, hardware, proposed_blocks):
     """Every block of Fig. 3 is a named subsystem with named ports; the Graphviz picture renders."""
     from stage_sim.diagram import build_closed_loop, diagram_svg

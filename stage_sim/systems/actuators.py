@@ -17,12 +17,13 @@ The physics is stage_sim.actuation (force map, commutation laws) and stage_sim.a
 from __future__ import annotations
 
 import numpy as np
+from scipy.sparse import csr_matrix
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from ..actuation import Actuators, OutsideForceMap
 from ..amplifier import amplifier_step, current_loop
 from ..instruments import telemetry_names
-from .kernels import chain_step, predicted_readout, readout
+from .kernels import chain_step, loop_steps, readout
 
 
 class ActuatorModel:
@@ -209,67 +210,85 @@ class ActuatorChain(_Discrete):
         context.SetDiscreteState(g["amplifier"], np.concatenate((current, integral)))
 
 
-class SensorActuatorChain(_Discrete):
-    """The fast path's one Python block: the actuator chain (ActuatorChain's step) plus the sensor
-    read-out, in one discrete update (one Python callback per period).
+class NonlinearLoop(LeafSystem):
+    """The fast path with nonlinear actuators: the whole sampled loop (the modal plant, the sensor
+    read-out with noise, range and quantization, T_y, the SISO bank, T_u and the actuator chain of
+    ActuatorChain) as one discrete system, `batch` controller periods per update (one Python callback
+    per batch, kernels.loop_steps; the arithmetic of every period is the structured Diagram's).
 
-    Inputs force_command (2A), plant_outputs (the modal plant's stacked outputs: sensor readings S, array
-    motion 6A, modal coordinates and rates) and setpoints ([unit noise S, reference n_c, feedforward n_c]).
-    The read-out the controller uses at the next sample, clip/quantize(y_{k+1} + sigma w_{k+1})
-    (sensors.SensorModel.read), is computed now from the sampled plant (y_{k+1} = C_s (Ad x_k +
-    Bd_wrench W_k + gd), x_k read off the plant outputs, W_k the wrench held over the period) and held as
-    the state output `measurements`: the numbers a feed-through read-out gives at t_{k+1}. Outputs wrench
-    (6A) and telemetry = [measurements S, reference n_c, feedforward n_c, wrench 6A, currents, voltages,
-    saturated 3A each] (one logger).
+    No input ports: the setpoint tracks (unit noise (T, S), reference and feedforward (T, n_c), external
+    wrench (T, 6A)) are sampled once per period, as the structured Diagram's TrajectorySource gives them
+    at the sample times. State group "loop" (kernels.loop_step's layout) and group "rows", the output
+    `rows`: the logged rows of the last batch's samples k with k % every == 0 (batch / every rows of
+    kernels.loop_steps' row layout), logged once per batch; `log_map` turns them into the named signals.
+    The read-out the controller uses at t_{k+1} is computed at t_k from the plant state x_p' the update
+    produces: it equals a feed-through read-out of the sampled plant at t_{k+1}.
     """
 
-    def __init__(self, design, hardware, blocks, sensors, noise):
-        """blocks: control.loops.LoopBlocks (the sampled plant); sensors: sensors.SensorModel; noise (T, S)
-        unit samples, one per period (the setpoints' noise track)."""
+    def __init__(self, design, hardware, blocks, sensors, tracks, batch, every=1):
+        """blocks: control.loops.LoopBlocks; sensors: sensors.SensorModel; tracks: dict of (T, .) arrays
+        noise, reference, feedforward, disturbance (wrench, 6A); batch: periods per update, a multiple
+        of `every` (log every this many periods)."""
+        super().__init__()
+        self.model = m = ActuatorModel(design, hardware)
         p, cp = blocks.plant, blocks.plant.plant
-        ns, nc, n_arr, n_mod = blocks.n_s, blocks.n_c, cp.C_arrays.shape[0], cp.C_modal.shape[0]
-        super().__init__(design, hardware, [("force_command", lambda m: m.n_forces),
-                                            ("plant_outputs", ns + n_arr + n_mod), ("setpoints", ns + 2 * nc)],
-                         [("wrench", lambda m: m.n_wrench), ("telemetry", lambda m: ns + 2 * nc + m.n_wrench + 3 * m.n_phases),
-                          ("measurements", ns)],
-                         [("amplifier", lambda m: 2 * m.n_phases)])
-        ahead = cp.C_sensors @ p.Ad  # (S, nx) on x = [eta, eta' (the C_modal rows), sensor states (C_sensors rows)]
-        predict = np.zeros((ns, ns + n_arr + n_mod))
-        predict[:, :ns] = ahead[:, n_mod:]
-        predict[:, ns + n_arr:] = ahead[:, :n_mod]
-        self._readout = (predict, np.ascontiguousarray(cp.C_sensors @ p.Bd_wrench), cp.C_sensors @ p.gd)
-        self._sensors = (sensors.noise_rms, sensors.low, sensors.high, sensors.resolution)
-        self._noise, self._dt = np.asarray(noise, float), blocks.dt
-        self._motion = slice(ns, ns + n_arr)
-        self._tel = np.empty(ns + 2 * nc + self.model.n_wrench + 3 * self.model.n_phases)  # the logged row
-        self._m, self._sp = self._tel[:ns], self._tel[ns:ns + 2 * nc]  # views: written in place each period
-        self._step = _ChainStep(self.model, self._tel[ns + 2 * nc:])
+        Ac, Bc, Cc, Dc = blocks.controller_bank()
+        ns, nc = blocks.n_s, blocks.n_c
+        S = np.hstack([-blocks.T_y, np.eye(nc), np.zeros((nc, nc))])  # e = S s, s = [m, r, u_ff]
+        F = np.hstack([np.zeros((nc, ns + nc)), np.eye(nc)])  # u_ff = F s
+        c = np.ascontiguousarray
+        self._tracks = tuple(c(tracks[k], float) for k in ("noise", "reference", "feedforward", "disturbance"))
+        self._C_s, self._C_arr = c(cp.C_sensors), c(cp.C_arrays)
+        self._sensors = tuple(c(a, float) for a in (sensors.noise_rms, sensors.low, sensors.high, sensors.resolution))
+        Ad, Ca = (csr_matrix(a) for a in (p.Ad, cp.C_arrays))
+        loop = (Ad.indptr, Ad.indices, Ad.data, c(p.Bd_wrench), c(p.gd), self._C_s, Ca.indptr, Ca.indices, Ca.data,
+                c(Ac), c(Bc @ S), c(blocks.T_u @ Cc), c(blocks.T_u @ (Dc @ S + F)))
+        self.batch, self.every, self.dt = batch, every, blocks.dt
+        self._args = (batch, every) + self._tracks + loop + self._sensors + m.kernel_args()
+        self.sizes = {"plant": p.Ad.shape[0], "controllers": Ac.shape[0], "amplifiers": 2 * m.n_phases,
+                      "measurements": ns, "wrench": m.n_wrench, "currents": m.n_phases, "voltages": m.n_phases,
+                      "saturated": m.n_phases}
+        logged = [k for k in self.sizes if k not in ("controllers", "amplifiers")]
+        self.row = {k: self.sizes[k] for k in logged}  # one logged row, in order
+        self.rows_per_update = batch // every
+        self._loop = self.DeclareDiscreteState(sum(self.sizes.values()))
+        self._rows = self.DeclareDiscreteState(self.rows_per_update * sum(self.row.values()))
+        self.DeclareStateOutputPort("rows", self._rows)
+        self.DeclarePeriodicDiscreteUpdateEvent(batch * self.dt, 0.0, self._update)
 
     def _update(self, context, state):
-        g = self._groups
-        force, outputs, setpoints = (port.Eval(context) for port in self._inputs)
-        held = context.get_discrete_state(g["wrench"]).get_value()  # the wrench over [t_k, t_k+1)
-        amp = context.get_discrete_state(g["amplifier"]).get_value()
+        x = context.get_discrete_state().get_value(0)
         t = context.get_time()
-        k = min(int(round(t / self._dt)) + 1, len(self._noise) - 1)
-        predicted_readout(outputs, held, *self._readout, self._noise[k], *self._sensors, self._m)
-        self._sp[:] = setpoints[len(self._m):]  # reference and feedforward (the noise part is not logged)
-        w, _, new = self._step(force, outputs[self._motion], amp, t)
-        state.set_value(g["wrench"], w)
-        state.set_value(g["telemetry"], self._tel)
-        state.set_value(g["measurements"], self._m)
-        state.set_value(g["amplifier"], new)
+        k = int(round(t / self.dt))
+        off = loop_steps(x, state.get_mutable_value(0), state.get_mutable_value(1), k, *self._args)
+        if off >= 0:
+            n_arrays = self.model.n_arrays
+            step, a = divmod(off, n_arrays)
+            act = self.model.actuators
+            u, v, gap, _ = act.array_coordinates(self._C_arr @ state.get_value(0)[:self.sizes["plant"]])
+            raise OutsideForceMap(f"t = {(k + step) * self.dt:.4f} s: " + act.outside_message(a, u[a], v[a], gap[a]))
 
-    set_steady_state = ActuatorChain.set_steady_state
+    def initial_state(self, x_p, x_c, forces) -> tuple[np.ndarray, np.ndarray]:
+        """(loop, rows): the state holding the force command `forces` (2A) at rest at the plant state
+        x_p's array positions (ActuatorModel.steady_state), controllers at x_c, the read-out of x_p
+        (noise sample 0); every row the initial sample's."""
+        m = self.model
+        current, integral, held = m.steady_state(forces, self._C_arr @ x_p)
+        meas = np.empty(self.sizes["measurements"])
+        readout(self._C_s @ x_p, self._tracks[0][0], *self._sensors, meas)
+        row = np.concatenate((x_p, meas, held, current, np.zeros(2 * m.n_phases)))
+        loop = np.concatenate((x_p, x_c, current, integral, meas, held, current, np.zeros(2 * m.n_phases)))
+        return loop, np.tile(row, self.rows_per_update)
 
-    def set_readout(self, context, readings, reference, feedforward):
-        """Start with the read-out of the sensor readings (S,) (noise sample 0) held, and the telemetry's
-        controller part [measurements, reference, feedforward] (call after set_steady_state)."""
-        g = self._groups
-        m = np.empty(len(readings))
-        readout(np.asarray(readings, float), self._noise[0], *self._sensors, m)
-        context.SetDiscreteState(g["measurements"], m)
-        tel = context.get_discrete_state(g["telemetry"]).get_value().copy()
-        head = np.concatenate((m, reference, feedforward))
-        tel[:len(head)] = head
-        context.SetDiscreteState(g["telemetry"], tel)
+    def log_map(self, n_tracks, reference_columns, outputs):
+        """(M, N): the named signals of a logged row, [plant outputs (`outputs` @ x_p), measurements,
+        reference, feedforward, wrench, currents, voltages, saturated] = M row + N tracks, tracks = [noise,
+        reference, feedforward, disturbance] (n_tracks columns; reference and feedforward at
+        `reference_columns`)."""
+        n, npl, ns = sum(self.row.values()), self.sizes["plant"], self.sizes["measurements"]
+        plant = np.hstack([outputs, np.zeros((outputs.shape[0], n - npl))])
+        gap = np.zeros((len(reference_columns), n))
+        M = np.vstack([plant, np.eye(n)[npl:npl + ns], gap, np.eye(n)[npl + ns:]])
+        N = np.zeros((M.shape[0], n_tracks))
+        N[outputs.shape[0] + ns + np.arange(len(reference_columns)), reference_columns] = 1.0
+        return M, N

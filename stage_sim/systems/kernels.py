@@ -131,17 +131,108 @@ def readout(y, w, sigma, low, high, resolution, out):
 
 
 @njit(cache=True)
-def predicted_readout(outputs, wrench, predict, wrench_gain, drift, w, sigma, low, high, resolution, out):
-    """The sensor read-out one period ahead: y' = predict @ outputs + wrench_gain @ wrench + drift (the
-    sampled plant's filtered sensor readings at the next sample, from this sample's plant outputs and the
-    wrench held over the period), then `readout` with the next noise sample w."""
-    n = out.shape[0]
-    y = np.empty(n)
-    for i in range(n):
-        acc = drift[i]
-        for j in range(outputs.shape[0]):
-            acc += predict[i, j] * outputs[j]
-        for j in range(wrench.shape[0]):
-            acc += wrench_gain[i, j] * wrench[j]
-        y[i] = acc
-    readout(y, w, sigma, low, high, resolution, out)
+def _sparse_times(indptr, indices, data, x, out, add):
+    """out (+)= A x for A in CSR form (scipy.sparse.csr_matrix fields); `add` keeps out's values."""
+    for r in range(indptr.shape[0] - 1):
+        acc = out[r] if add else 0.0
+        for n in range(indptr[r], indptr[r + 1]):
+            acc += data[n] * x[indices[n]]
+        out[r] = acc
+
+
+@njit(cache=True)
+def loop_steps(x, out, rows, k, n_steps, every, noise, reference, feedforward, disturbance,
+               Ad_ptr, Ad_idx, Ad_val, Bw, gd, C_s, Ca_ptr, Ca_idx, Ca_val, Ac, Bs, Cu, Ds,
+               sigma, low, high, resolution,
+               coefficients, grid, frames, map_law, park, wavenumber, gap0,
+               full, probe, step, decay, kp, ki, resistance, lim_i, lim_v, substeps):
+    """n_steps controller periods of `loop_step` from the state x at t_k to out at t_{k + n_steps}; the
+    logged row [x_p, m, W, currents, voltages, saturated] (loop_step's state without x_c and the
+    amplifiers) of every sample k + i (i = 1..n_steps) with (k + i) % every == 0 goes to the next row
+    of `rows` (flat, n_steps / every rows). Returns -1, or i * A + a for the first array a off the force
+    map at step i (out then holds the state at t_{k + i})."""
+    npl, nk = Bw.shape[0], Ac.shape[0]
+    skip = npl + nk + 2 * 3 * frames.shape[0]  # x_p | x_c, amplifiers | m, W, ...
+    width = npl + x.shape[0] - skip
+    now, nxt = x.copy(), np.empty_like(x)
+    r = 0
+    for i in range(n_steps):
+        off = loop_step(now, nxt, k + i, noise, reference, feedforward, disturbance,
+                        Ad_ptr, Ad_idx, Ad_val, Bw, gd, C_s, Ca_ptr, Ca_idx, Ca_val, Ac, Bs, Cu, Ds,
+                        sigma, low, high, resolution, coefficients, grid, frames, map_law, park, wavenumber,
+                        gap0, full, probe, step, decay, kp, ki, resistance, lim_i, lim_v, substeps)
+        if off >= 0:
+            out[:] = now
+            return i * frames.shape[0] + off
+        now, nxt = nxt, now
+        if (k + i + 1) % every == 0:
+            rows[r * width:r * width + npl] = now[:npl]
+            rows[r * width + npl:(r + 1) * width] = now[skip:]
+            r += 1
+    out[:] = now
+    return -1
+
+
+@njit(cache=True)
+def loop_step(x, out, k, noise, reference, feedforward, disturbance,
+              Ad_ptr, Ad_idx, Ad_val, Bw, gd, C_s, Ca_ptr, Ca_idx, Ca_val, Ac, Bs, Cu, Ds,
+              sigma, low, high, resolution,
+              coefficients, grid, frames, map_law, park, wavenumber, gap0,
+              full, probe, step, decay, kp, ki, resistance, lim_i, lim_v, substeps):
+    """One controller period of the whole nonlinear loop (systems.actuators.NonlinearLoop): the state
+    x = [plant x_p, controllers x_c, amplifiers (currents 3A, integrals 3A), measurements m (S), wrench W
+    (6A, held over this period), period-average currents, voltages, saturation flags (3A each)] at t_k
+    -> out, the same at t_{k+1}. With the tracks' row k (noise row k + 1 for the next read-out):
+      s = [m, r_k, u_ff,k];  u = Cu x_c + Ds s (force command, T_u (C(r - T_y m) + u_ff));  x_c' = Ac x_c + Bs s
+      x_p' = Ad x_p + Bw (W + d_k) + gd;  m' = read(C_s x_p' + sigma w_{k+1}) (`readout`)
+      W', telemetry, amplifiers' = chain_step(u, C_arr x_p, amplifiers)
+    Ad and C_arr (sparse: modal 2 x 2 blocks, mode shapes at the arrays) in CSR form. Returns -1, or the
+    index of the first array off the force map (out is then incomplete)."""
+    npl, nk, ns = Bw.shape[0], Ac.shape[0], C_s.shape[0]
+    nw, nph = Bw.shape[1], 3 * frames.shape[0]
+    last = noise.shape[0] - 1
+    kk, k1 = min(k, last), min(k + 1, last)
+    o_amp = npl + nk
+    o_m = o_amp + 2 * nph
+    o_w = o_m + ns
+    nc = reference.shape[1]
+    s = np.empty(ns + 2 * nc)
+    s[:ns] = x[o_m:o_w]
+    s[ns:ns + nc] = reference[kk]
+    s[ns + nc:] = feedforward[kk]
+    force = np.empty(Cu.shape[0])
+    for r in range(Cu.shape[0]):
+        acc = 0.0
+        for j in range(nk):
+            acc += Cu[r, j] * x[npl + j]
+        for j in range(s.shape[0]):
+            acc += Ds[r, j] * s[j]
+        force[r] = acc
+    for r in range(nk):
+        acc = 0.0
+        for j in range(nk):
+            acc += Ac[r, j] * x[npl + j]
+        for j in range(s.shape[0]):
+            acc += Bs[r, j] * s[j]
+        out[npl + r] = acc
+    motion = np.empty(Ca_ptr.shape[0] - 1)
+    _sparse_times(Ca_ptr, Ca_idx, Ca_val, x, motion, False)
+    wrench = np.empty(nw)
+    for j in range(nw):
+        wrench[j] = x[o_w + j] + disturbance[kk, j]
+    for r in range(npl):
+        acc = gd[r]
+        for j in range(nw):
+            acc += Bw[r, j] * wrench[j]
+        out[r] = acc
+    _sparse_times(Ad_ptr, Ad_idx, Ad_val, x, out, True)
+    y = np.empty(ns)
+    for r in range(ns):
+        acc = 0.0
+        for j in range(npl):
+            acc += C_s[r, j] * out[j]
+        y[r] = acc
+    readout(y, noise[k1], sigma, low, high, resolution, out[o_m:o_w])
+    return chain_step(force, motion, x[o_amp:o_m], wrench, out[o_w:], out[o_amp:o_m],
+                      coefficients, grid, frames, map_law, park, wavenumber, gap0,
+                      full, probe, step, decay, kp, ki, resistance, lim_i, lim_v, substeps)

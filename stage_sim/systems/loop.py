@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import (Adder, AffineSystem, Demultiplexer, LinearSystem, MatrixGain,
-                                        Multiplexer, TrajectorySource)
+                                        Multiplexer, TrajectorySource, ZeroOrderHold)
 from pydrake.trajectories import PiecewisePolynomial
 
 from ..sensors import SensorModel
@@ -142,43 +142,33 @@ def linear_sensors(model: SensorModel, parent) -> Group:
     return g.finish()
 
 
-def fused_controller(blocks, parent) -> Group:
-    """Group "controller" (fast path, added flat): T_y, the SISO bank and T_u fused into one LinearSystem.
-
-    Inputs `measurements` (S) and `setpoints` (S unit noise samples, unused here: the read-out upstream
-    adds the noise; reference n_c; feedforward n_c); output `force_command` (F) = T_u (C(r - T_y y) + u_ff)."""
-    A, B, C, D = blocks.controller_bank()
-    Ty, Tu, n, ns = blocks.T_y, blocks.T_u, blocks.n_c, blocks.n_s
-    E = np.hstack([-Ty, np.zeros((n, ns)), np.eye(n), np.zeros((n, n))])  # e = E v
-    F = np.hstack([np.zeros((n, 2 * ns + n)), np.eye(n)])  # u_ff = F v
-    g = Group(parent, "controller", False)
-    mux = g.add(Multiplexer([ns, ns + 2 * n]), "inputs")
-    lin = g.add(LinearSystem(A, B @ E, Tu @ C, Tu @ (D @ E + F), blocks.dt), "decoupling_bank_recoupling")
-    g.inputs["measurements"], g.inputs["setpoints"] = mux.get_input_port(0), mux.get_input_port(1)
-    g.builder.Connect(mux.get_output_port(0), lin.get_input_port(0))
-    g.outputs["force_command"] = lin.get_output_port(0)
-    return g.finish()
-
-
 def closed_loop(blocks, noise_rms, parent, disturbance=False) -> Group:
     """Group "loop" (fast path of the all-linear option, added flat): plant, actuators, T_y, the SISO bank
-    and T_u as one C++ AffineSystem "dynamics" (control.loops.LoopBlocks.closed_loop_system), state
-    [plant, actuators, controllers]. Inputs `setpoints` ([unit noise S, reference n_c, feedforward n_c])
-    and, with `disturbance`, `disturbance` (6A wrench); output `outputs` = [plant outputs, measurements S,
-    reference n_c, feedforward n_c, actuator wrench 6A]."""
+    and T_u as one discrete affine map x' = A x + B v + f0 (control.loops.LoopBlocks.closed_loop_system),
+    state x = [plant, actuators, controllers] held by a C++ ZeroOrderHold "state", the map a stateless
+    C++ AffineSystem "update" on [x, v] (Multiplexer "inputs"). Inputs `setpoints` ([unit noise S,
+    reference n_c, feedforward n_c]) and, with `disturbance`, `disturbance` (6A wrench); output `state`.
+    The named outputs y = C x + D v of closed_loop_system are not computed per step: `log_map` gives
+    (C, D) for the logged state (the per-step output product would cost as much as the update)."""
     A, B, C, D, f0 = blocks.closed_loop_system(noise_rms)
     n_in = blocks.n_s + 2 * blocks.n_c
     if not disturbance:
         B, D = B[:, :n_in], D[:, :n_in]
+    n = A.shape[0]
     g = Group(parent, "loop", False)
-    sys = g.add(AffineSystem(A, B, f0, C, D, np.zeros(C.shape[0]), blocks.dt), "dynamics")
+    hold = g.add(ZeroOrderHold(blocks.dt, n), "state")
+    parts = [n, n_in] + ([B.shape[1] - n_in] if disturbance else [])
+    mux = g.add(Multiplexer(parts), "inputs")
+    update = g.add(AffineSystem(np.zeros((0, 0)), np.zeros((0, sum(parts))), np.zeros(0), np.zeros((n, 0)),
+                                np.hstack([A, B]), f0, 0.0), "update")
+    g.builder.Connect(hold.get_output_port(0), mux.get_input_port(0))
+    g.builder.Connect(mux.get_output_port(0), update.get_input_port(0))
+    g.builder.Connect(update.get_output_port(0), hold.get_input_port(0))
+    g.inputs["setpoints"] = mux.get_input_port(1)
     if disturbance:
-        mux = g.add(Multiplexer([n_in, B.shape[1] - n_in]), "inputs")
-        g.builder.Connect(mux.get_output_port(0), sys.get_input_port(0))
-        g.inputs["setpoints"], g.inputs["disturbance"] = mux.get_input_port(0), mux.get_input_port(1)
-    else:
-        g.inputs["setpoints"] = sys.get_input_port(0)
-    g.outputs["outputs"] = sys.get_output_port(0)
+        g.inputs["disturbance"] = mux.get_input_port(2)
+    g.outputs["state"] = hold.get_output_port(0)
+    g.log_map = (C, D)
     return g.finish()
 
 
