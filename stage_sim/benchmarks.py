@@ -100,29 +100,46 @@ def _tuned(design_path):
     return design, hardware, evaluate(design, hardware).blocks
 
 
-def bench_closed_loop(design_path, repeat=3, duration=0.5):
+def bench_closed_loop(design_path, repeat=5, duration=0.5):
     """Closed-loop real-time factor (simulated s / wall s) of a 0.5 s hold at 10 kHz, 20 modes: nonlinear
     actuators (Halbach force with position-dependent commutation, PA12 saturation, sensor quantization)
     and the all-C++ linear option, with their ratios to an all-C++ LinearSystem loop of the same state
-    count measured in the same run. The fast path (`structure="fused"`) is the measured case; the
-    structured Diagram (the paper's Fig. 3 as named systems, the default for users) is reported beside it."""
-    from .diagram import Scenario
+    count. The fast path (`structure="fused"`) is the measured case; the structured Diagram (the paper's
+    Fig. 3 as named systems, the default for users) is reported beside it, and the nonlinear fast path
+    logging every 10th period. The cases run round-robin, `repeat` rounds; each ratio is the median over
+    the rounds of the ratio within a round (the machine's load changes between rounds, not within)."""
+    from .diagram import FAST_BATCH, Scenario
+    from .simulate import run
 
     design, hardware, blocks = _tuned(design_path)
-    nonlinear = _scenario_rtf(design, hardware, Scenario("hold", duration, structure="fused"), blocks, repeat)
-    linear = _scenario_rtf(design, hardware, Scenario("hold", duration, actuators="linear", structure="fused"),
-                           blocks, repeat)
-    structured = _scenario_rtf(design, hardware, Scenario("hold", duration), blocks, repeat)
-    structured_linear = _scenario_rtf(design, hardware, Scenario("hold", duration, actuators="linear"), blocks, repeat)
     n_states = blocks.closed_loop_matrix().shape[0]
-    ref = _reference_loop_rtf(n_states, blocks.n_f, duration, repeat)
-    return {"case": "closed_loop", "design": str(design_path), "duration_s": duration, "sample_rate_hz": 1 / blocks.dt,
-            "flexible_modes": blocks.plant.plant.n_eta - 6, "closed_loop_states": n_states,
-            "rtf_nonlinear_median": nonlinear, "rtf_linear_median": linear, "rtf_reference_cpp_median": ref,
-            "nonlinear_to_reference": nonlinear / ref, "linear_to_reference": linear / ref,
-            "rtf_structured_nonlinear_median": structured, "rtf_structured_linear_median": structured_linear,
-            "structured_to_fast_nonlinear": structured / nonlinear, "structured_to_fast_linear": structured_linear / linear,
-            "goal_nonlinear": 5.0, "goal_linear": 20.0, "repeat": repeat}
+    cases = {"nonlinear": Scenario("hold", duration, structure="fused"),
+             "linear": Scenario("hold", duration, actuators="linear", structure="fused"),
+             "nonlinear_log_every_10": Scenario("hold", duration, structure="fused", log_every=10),
+             "structured_nonlinear": Scenario("hold", duration),
+             "structured_linear": Scenario("hold", duration, actuators="linear")}
+    for sc in cases.values():
+        run(design, hardware, sc, blocks)  # warm-up: numba kernels compiled/loaded
+    rounds = []
+    for _ in range(repeat):
+        r = {name: run(design, hardware, sc, blocks).real_time_factor for name, sc in cases.items()}
+        r["reference_cpp"] = _reference_loop_rtf(n_states, blocks.n_f, duration, 1)
+        rounds.append(r)
+
+    def med(f):
+        return statistics.median(f(r) for r in rounds)
+
+    out = {"case": "closed_loop", "design": str(design_path), "duration_s": duration, "sample_rate_hz": 1 / blocks.dt,
+           "flexible_modes": blocks.plant.plant.n_eta - 6, "closed_loop_states": n_states,
+           "fast_batch_periods": FAST_BATCH}
+    for name in list(cases) + ["reference_cpp"]:
+        out[f"rtf_{name}_median"] = med(lambda r: r[name])
+    for name in ("nonlinear", "linear", "nonlinear_log_every_10"):
+        out[f"{name}_to_reference"] = med(lambda r: r[name] / r["reference_cpp"])
+    for kind in ("nonlinear", "linear"):
+        out[f"structured_to_fast_{kind}"] = med(lambda r: r[f"structured_{kind}"] / r[kind])
+    return {**out, "goal_nonlinear_to_reference": 0.5, "goal_linear_to_reference": 0.8,
+            "goal_structured_to_fast": 0.5, "repeat": repeat}
 
 
 def bench_scan(design_path, repeat=3):

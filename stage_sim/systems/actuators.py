@@ -3,10 +3,11 @@
 Timing (one sample of computation delay): the force command computed from the measurements
 at t_k is commutated with the array positions of t_k and drives the current loops over
 [t_{k+1}, t_{k+2}); the wrench held over that period is Phi^T i_avg, the force map times the period's
-average phase currents (the plant holds its inputs per period). `ActuatorChain` does all of it in one
-discrete update (the simulation's actuator block); `Commutation` and `HalbachActuators` are feed-through
-blocks and `PA12Amplifiers` is the discrete, delaying one, for users composing their own diagrams (the
-only difference: HalbachActuators uses the live array position instead of the one latched at t_k).
+average phase currents (the plant holds its inputs per period). The structured Diagram uses
+`Commutation` and `HalbachActuators` (feed-through) and `PA12Amplifiers` (the discrete, delaying one);
+`ActuatorChain` does all three in one discrete update (kernels.chain_step) for users composing their
+own diagrams; `NonlinearLoop` is the fast path's whole loop (plant, read-out, controllers and the same
+chain_step) in one block.
 
 Ports (named; sizes from the design's A arrays, signal names in stage_sim.instruments): force_command
 (2A: thrust and vertical force of each array); array_motion (6A) = array-centre displacements dx, dy, dz
