@@ -57,8 +57,18 @@ def test_infeasible_problem_is_reported(coarse):
 
 def test_cobyla_and_slsqp_reach_the_same_optimum(coarse):
     """Eq. (1) on the coarse mesh, proposed targets: both algorithms end feasible at the same mass
-    (0.5 %); SLSQP needs fewer FE solves (reported)."""
+    (0.5 %); SLSQP needs fewer FE solves (reported). Started again at COBYLA's optimum, the first search
+    (a box of +-5 % of each range, at most START_BUDGET evaluations) ends there: feasible, mass within
+    0.1 %, in at most START_BUDGET + 1 FE solves, where the far start needed the whole-range search."""
+    from stage_sim.design.geometry_opt import START_BUDGET
+
     a = optimize_geometry(coarse, 1, 2 * np.pi * 50, 2 * np.pi * 600, "LN_COBYLA", max_eval=250, n_modes=6)
+    near = optimize_geometry(coarse, 1, 2 * np.pi * 50, 2 * np.pi * 600, "LN_COBYLA", x0=a.theta, max_eval=250,
+                             n_modes=6)
+    print(f"\nCOBYLA from its optimum: {near.fe_solves} FE solves, {near.mass:.5f} kg")
+    assert a.fe_solves > START_BUDGET + 1 and near.feasible, near.message
+    assert near.fe_solves <= START_BUDGET + 1
+    assert near.mass == pytest.approx(a.mass, rel=1e-3)
     b = optimize_geometry(coarse, 1, 2 * np.pi * 50, 2 * np.pi * 600, "LD_SLSQP", max_eval=60, n_modes=6)
     print(f"\nCOBYLA {a.mass:.4f} kg in {a.fe_solves} FE solves; SLSQP {b.mass:.4f} kg in {b.fe_solves} "
           f"FE solves + {b.gradient_solves} gradient passes")

@@ -169,9 +169,22 @@ class GeometryResult:
     history: list
 
 
+START_RADIUS = 0.05  # half-width of the first search box around the start, fraction of each range
+START_BUDGET = 60  # evaluations of the first search (COBYLA may circle an active constraint for hundreds)
+EDGE = 1e-3  # a solution this close (fraction of the box) to a face of the first box has hit it
+
+
 def optimize_geometry(design, n_controlled, omega_low, omega_high, algorithm="LN_COBYLA", x0=None,
-                      max_eval=400, xtol=1e-4, progress=None, n_modes=10):
-    """Solve eq. (1) with Drake's NloptSolver; returns a GeometryResult (infeasible = clear report)."""
+                      max_eval=400, xtol=1e-4, progress=None, n_modes=10, start_radius=START_RADIUS):
+    """Solve eq. (1) with Drake's NloptSolver; returns a GeometryResult (infeasible = clear report).
+
+    The search starts in a box of +-start_radius (a fraction of each free parameter's range) around the
+    start, with at most START_BUDGET evaluations: NLopt scales its initial step (COBYLA's trust region)
+    to the box, so a start at or near an optimum is recognized in a few dozen FE solves (started at its
+    own optimum over the whole range, COBYLA circled the active frequency constraints until the
+    300-evaluation limit). Only if that solution is infeasible or lies on a face of the box that is not
+    a bound does a search over the whole range follow, from it, with the rest of max_eval (FE solves
+    cached across both). start_radius >= 0.5 searches the whole range at once."""
     from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue, InitializeAutoDiff
     from pydrake.solvers import MathematicalProgram, NloptSolver, SolverOptions
 
@@ -261,23 +274,39 @@ def optimize_geometry(design, n_controlled, omega_low, omega_high, algorithm="LN
 
         problem.gradients = cached_gradients
 
-    prog = MathematicalProgram()
-    x = prog.NewContinuousVariables(n_free, "u")
-    prog.AddBoundingBoxConstraint(np.zeros(n_free), np.ones(n_free), x)
-    prog.AddCost(cost, vars=x)
-    prog.AddConstraint(constraints, lb=np.full(problem.n_constraints(), -np.inf),
-                       ub=np.zeros(problem.n_constraints()), vars=x)
     solver = NloptSolver()
-    opts = SolverOptions()
-    opts.SetOption(solver.id(), "algorithm", algorithm)
-    opts.SetOption(solver.id(), "xtol_rel", xtol)
-    opts.SetOption(solver.id(), "xtol_abs", xtol)  # normalized variables: parameters at a bound have u = 0
-    opts.SetOption(solver.id(), "max_eval", max_eval)
-    opts.SetOption(solver.id(), "constraint_tol", 1e-4)
+
+    def search(lo, hi, u0, budget):
+        prog = MathematicalProgram()
+        x = prog.NewContinuousVariables(n_free, "u")
+        prog.AddBoundingBoxConstraint(lo, hi, x)
+        prog.AddCost(cost, vars=x)
+        prog.AddConstraint(constraints, lb=np.full(problem.n_constraints(), -np.inf),
+                           ub=np.zeros(problem.n_constraints()), vars=x)
+        opts = SolverOptions()
+        opts.SetOption(solver.id(), "algorithm", algorithm)
+        opts.SetOption(solver.id(), "xtol_rel", xtol)
+        opts.SetOption(solver.id(), "xtol_abs", xtol)  # normalized variables: parameters at a bound have u = 0
+        opts.SetOption(solver.id(), "max_eval", budget)
+        opts.SetOption(solver.id(), "constraint_tol", 1e-4)
+        result = solver.Solve(prog, u0, opts)
+        return result, np.clip(np.asarray(result.GetSolution(x)), lo, hi)
+
     t0 = time.perf_counter()
-    result = solver.Solve(prog, u_start, opts)
+    whole = (np.zeros(n_free), np.ones(n_free))
+    if start_radius < 0.5:
+        box = np.maximum(u_start - start_radius, 0.0), np.minimum(u_start + start_radius, 1.0)
+        result, u = search(*box, u_start, min(max_eval, START_BUDGET))
+        room = EDGE * (box[1] - box[0])
+        on_face = ((u - box[0] < room) & (box[0] > 0)) | ((box[1] - u < room) & (box[1] < 1))
+        ev = problem.evaluate(theta_of(u))
+        inside = not on_face.any() and bool(np.all(problem.constraint_values(ev) <= 1e-3))
+        if not inside and problem.fe_solves < max_eval:
+            result, u = search(*whole, u, max_eval - problem.fe_solves)
+    else:
+        result, u = search(*whole, u_start, max_eval)
     wall = time.perf_counter() - t0
-    theta = theta_of(np.asarray(result.GetSolution(x)))
+    theta = theta_of(u)
     ev = problem.evaluate(theta)
     g = problem.constraint_values(ev)
     feasible = bool(np.all(g <= 1e-3)) and (n_controlled == 0 or bool(np.all(ev.mac > 0.5)))

@@ -60,7 +60,7 @@ def _run_point(args):
     hardware = load_hardware(hardware_path)
     n = 1 if family == "controlled" else 0
     r = optimize_geometry(design, n, design.control.omega_low, 2 * np.pi * bound_hz, algorithm=algorithm,
-                          max_eval=max_eval)
+                          max_eval=max_eval, start_radius=1.0)  # the start is another bound's optimum: far
     design = design.with_geometry(type(design.geometry).from_vector(r.theta)).with_control(controlled_modes=n)
     ev = evaluate(design, hardware, place=True, sampling_only=True, cache=False)
     row = {"layout": design.layout.family, "family": family, "bound_hz": bound_hz, "feasible": r.feasible,
