@@ -175,18 +175,33 @@ def bench_playback(design_path, repeat=3):
 
 
 def bench_codesign(design_path, repeat=1):
-    """Geometry optimization (eq. 1) of the proposed design: wall time and FE solves, COBYLA vs SLSQP."""
+    """Geometry optimization (eq. 1) started from the committed designs as a user would (the given one
+    and the committed baseline of its layout family): wall time, FE solves and mass with COBYLA, with the
+    first search in a box around the start (the default) and over the whole range at once (the former
+    behaviour) in the same run, and SLSQP from the given design."""
     from .config import load_design
     from .design.geometry_opt import optimize_geometry
+    from .paths import model_path
+    from .report import FAMILIES
 
     design = load_design(design_path)
-    c = design.control
-    out = {"case": "codesign_geometry", "design": str(design_path)}
-    for alg in ("LN_COBYLA", "LD_SLSQP"):
-        r = optimize_geometry(design, c.controlled_modes, c.omega_low, c.omega_high, algorithm=alg)
-        out[alg] = {"wall_time_s": r.wall_time, "fe_solves": r.fe_solves, "gradient_passes": r.gradient_solves,
-                    "mass_kg": r.mass, "feasible": r.feasible}
-    return out
+    baseline = load_design(model_path(FAMILIES[design.layout.family][0]))
+    out = {"case": "codesign_geometry", "design": str(design_path), "baseline": str(baseline.path)}
+    runs = [(d, "LN_COBYLA", radius) for d in (baseline, design) for radius in (None, 1.0)] + [(design, "LD_SLSQP", None)]
+    for d, alg, radius in runs:
+        c = d.control
+        extra = {} if radius is None else {"start_radius": radius}
+        r = optimize_geometry(d, c.controlled_modes, c.omega_low, c.omega_high, algorithm=alg, max_eval=300, **extra)
+        key = f"{d.name}.{alg}" + ("" if radius is None else ".whole_range_start")
+        out[key] = {"wall_time_s": r.wall_time, "fe_solves": r.fe_solves, "gradient_passes": r.gradient_solves,
+                    "mass_kg": r.mass, "start_mass_kg": r.history[0][1], "start_worst_constraint": float(np.max(r.history[0][2])),
+                    "feasible": r.feasible, "message": r.message}
+    for d in (baseline, design):
+        new, old = out[f"{d.name}.LN_COBYLA"], out[f"{d.name}.LN_COBYLA.whole_range_start"]
+        out[f"{d.name}.wall_time_ratio_box_to_whole_range"] = new["wall_time_s"] / old["wall_time_s"]
+    total = sum(out[f"{d.name}.LN_COBYLA"]["wall_time_s"] for d in (baseline, design))
+    total_old = sum(out[f"{d.name}.LN_COBYLA.whole_range_start"]["wall_time_s"] for d in (baseline, design))
+    return {**out, "both_designs_wall_time_ratio": total / total_old, "goal_ratio": 0.5}
 
 
 def bench_fe_calculix(design_path, repeat=3, n_modes=20):
