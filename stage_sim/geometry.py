@@ -38,6 +38,7 @@ class ShellMesh:
     quads: np.ndarray  # (E, 4) node indices, counter-clockwise seen from the element normal
     part: np.ndarray  # (E,) BASE / MAGNET / RIB / DIAGONAL
     base_nodes: np.ndarray  # (N,) bool: node lies on the base mid-surface
+    rib: np.ndarray  # (E,) rib of each element: its index in layout.rib_segments(geometry); -1 off the ribs
     rib_lengths: dict = field(default_factory=dict)  # total centre-line length per rib part (m)
     crossings: dict = field(default_factory=dict)  # footprint overlap areas at rib junctions (m^2)
 
@@ -140,7 +141,8 @@ def extruded_shell(design, base_xy, base_quads, levels, rib_lines, rib_lengths, 
     """ShellMesh of a base mesh and its ribs: each rib line (a sequence of base-node indices) is extruded
     into vertical shell strips through the node heights `levels` (m, levels[0] = base mid-surface).
 
-    rib_lines: [(lines, top level, part tag)]; rib nodes of one base node and level are shared by every
+    rib_lines: [(lines, top level, part tag, rib ids)], rib ids[i] the index of lines[i] in the layout's
+    rib_segments (-1: not one of them); rib nodes of one base node and level are shared by every
     rib through it (crossing ribs are connected). rib_lengths / crossings: the mass corrections
     (fem.assembly.part_sections)."""
     n_base = len(base_xy)
@@ -156,13 +158,14 @@ def extruded_shell(design, base_xy, base_quads, levels, rib_lines, rib_lengths, 
             extra_nodes.append((b, lev))
         return column[key]
 
-    rib_quads, rib_part = [], []
-    for lines, top, part in rib_lines:
-        for line in lines:
+    rib_quads, rib_part, rib_id = [], [], []
+    for lines, top, part, ids in rib_lines:
+        for line, rib in zip(lines, ids):
             for a, b in zip(line[:-1], line[1:]):
                 for lev in range(top):
                     rib_quads.append((col(a, lev), col(b, lev), col(b, lev + 1), col(a, lev + 1)))
                     rib_part.append(part)
+                    rib_id.append(rib)
     extra = np.array(extra_nodes, dtype=np.int64).reshape(-1, 2)
     nodes = np.zeros((n_base + len(extra), 3))
     nodes[:n_base, :2] = base_xy
@@ -176,7 +179,9 @@ def extruded_shell(design, base_xy, base_quads, levels, rib_lines, rib_lengths, 
     return ShellMesh(nodes=nodes, quads=np.concatenate([base_quads, rib_quads]),
                      part=np.concatenate([magnet_parts(design, base_xy, base_quads),
                                           np.array(rib_part, dtype=np.int64)]),
-                     base_nodes=base_nodes, rib_lengths=rib_lengths, crossings=crossings)
+                     base_nodes=base_nodes, rib=np.concatenate([np.full(len(base_quads), -1, np.int64),
+                                                                np.array(rib_id, dtype=np.int64)]),
+                     rib_lengths=rib_lengths, crossings=crossings)
 
 
 def cross_diagonal_mesh(design):
@@ -230,18 +235,22 @@ def cross_diagonal_mesh(design):
     # Rib lines as sequences of fine-grid base nodes.
     rib_pos = sorted({half, *design.layout.rib_lines} | {-half, *(-r for r in design.layout.rib_lines)})
     line_index = {round(v, 12): k for k, v in enumerate(f)}
-    ortho_lines = []
-    for p in rib_pos:
+    # ids in the order of layouts.CrossDiagonalLayout.rib_segments: along y at each x, along x at each y,
+    # then the two diagonals (y = x, y = -x) if they are there
+    n_ortho = len(rib_pos)  # lines per direction
+    ortho_lines, ortho_ids = [], []
+    for i, p in enumerate(rib_pos):
         k = line_index[round(p, 12)]
-        ortho_lines.append(fid[:, k])  # along x at y = p
-        ortho_lines.append(fid[k, :])  # along y at x = p
+        ortho_lines += [fid[:, k], fid[k, :]]  # along x at y = p, along y at x = p
+        ortho_ids += [n_ortho + i, i]
     diag_lines = [fid[np.arange(nf), np.arange(nf)], fid[np.arange(nf), np.arange(nf)[::-1]]]
+    diag_ids = [2 * n_ortho, 2 * n_ortho + 1] if g.diagonal_height > 0 else [-1, -1]
     levels = rib_levels(g, m.diagonal_layers, m.upper_layers)
     size = design.layout.size
-    n_ortho = len(rib_pos)  # lines per direction
     rib_lengths = {RIB: 2 * n_ortho * size, DIAGONAL: 2 * math.sqrt(2) * size}
     return extruded_shell(design, base_xy, quads, levels,
-                          [(ortho_lines, len(levels) - 1, RIB), (diag_lines, m.diagonal_layers, DIAGONAL)],
+                          [(ortho_lines, len(levels) - 1, RIB, ortho_ids),
+                           (diag_lines, m.diagonal_layers, DIAGONAL, diag_ids)],
                           rib_lengths, _crossing_areas(design, rib_pos))
 
 
@@ -279,7 +288,7 @@ def orthogonal_grid_mesh(design):
     t = g.base_thickness
     levels = t / 2 + (t / 2 + g.rib_height) * np.arange(n_layers + 1) / n_layers
     # every rib line spans the stage; each x-line crosses each y-line in a w x w square counted twice
-    return extruded_shell(design, base_xy, quads, levels, [(lines, n_layers, RIB)],
+    return extruded_shell(design, base_xy, quads, levels, [(lines, n_layers, RIB, range(len(lines)))],
                           {RIB: (len(xs) + len(ys)) * lay.size}, {RIB: len(xs) * len(ys) * g.rib_width**2})
 
 

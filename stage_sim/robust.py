@@ -8,7 +8,8 @@ the commutation stay those of the nominal design:
   array, and both force channels of an array scale by remanence x K(g0 + dg) / K(g0)
   (magnetics.Motor.force_constant, K ~ exp(-k g)); the FE mesh keeps the nominal footprints (a
   0.1 mm shift of the magnet mass is neglected);
-* structure: the section parameters change (the FE is re-solved on the changed shell mesh), each array's
+* structure: the base thickness changes, and each rib (layout.rib_segments) gets its own width and height
+  (the FE is re-solved on the changed shell mesh, as_built_mesh), each array's
   magnet layer density scales by its mass factor (consistent mass of that array's elements), and a
   payload adds rigid offset point masses m w_j T_j^T T_j to the base nodes under it, T_j = [I, -[d_j]x]
   with d_j the vertical offset of the payload's centre of mass from node j, so the rigid mass matrix
@@ -37,7 +38,7 @@ from .control.loops import LoopBlocks, loop_gains
 from .control.siso import digital_response
 from .control.tuning import closed_loop_radius, sensitivity_peak, tune_mimo
 from .errors import ModelError
-from .fem.assembly import assemble, part_sections
+from .fem.assembly import RIB_DIMENSIONS, assemble, part_sections, rib_dimensions, section_list
 from .fem.modal import modal_from_matrices
 from .fem.shell import stack_sections
 from .geometry import MAGNET
@@ -93,10 +94,10 @@ def payload_mass(mesh, payload, file) -> sp.csc_matrix:
     return sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
 
 
-def magnet_sections(design, mesh, mass_factors):
-    """Per-element sections (fem.shell.Sections) with each array's magnet density scaled by its factor."""
-    table = part_sections(design, mesh)
-    per_element = [table[p] for p in mesh.part]
+def magnet_sections(design, mesh, mass_factors, ribs=None):
+    """Per-element sections (fem.shell.Sections) with each array's magnet density scaled by its factor and
+    each rib's (width, height) from `ribs` (R, 2) (m; None: the design's)."""
+    per_element = section_list(design, mesh, ribs)
     centres = mesh.nodes[mesh.quads].mean(axis=1)[:, :2]
     mg = design.magnet_material
     for (lo, hi), factor in zip(footprints(design), mass_factors):
@@ -108,20 +109,70 @@ def magnet_sections(design, mesh, mass_factors):
     return stack_sections(per_element)
 
 
+HEIGHT_STEP = 1e-4  # m, step of height_slope (node heights are affine in theta_p: any step is exact)
+
+
+def height_slope(design, mesh, name) -> np.ndarray:
+    """(N,) d z / d theta_p[name] of the mesh nodes: both families' node levels are affine in the base
+    thickness and the rib heights (geometry.rib_levels, orthogonal_grid_mesh), so one step is exact."""
+    g = design.geometry
+    up = design.with_geometry(dataclasses.replace(g, **{name: getattr(g, name) + HEIGHT_STEP}))
+    return (up.layout.shell_mesh(up).nodes[:, 2] - mesh.nodes[:, 2]) / HEIGHT_STEP
+
+
+def node_average(mesh, elements, values) -> np.ndarray:
+    """(N,) mean of `values` (one per element of `elements`) over the elements at each node (0 elsewhere)."""
+    n = len(mesh.nodes)
+    nodes = mesh.quads[elements].ravel()
+    total = np.bincount(nodes, weights=np.repeat(values, 4), minlength=n)
+    count = np.bincount(nodes, minlength=n)
+    return np.divide(total, count, out=np.zeros(n), where=count > 0)
+
+
+def as_built_mesh(design, perturbation: Perturbation):
+    """(design at the mean sections, its shell mesh with each rib at its own height, (R, 2) each rib's
+    (width, height), m). The design's base thickness and each part's rib dimensions change by the
+    sample's mean over that part's ribs (so equal per-rib changes are exactly the per-part design); the
+    nodes of a rib then move by its deviation from that mean times d z / d height (height_slope),
+    averaged over the ribs through a node where ribs cross (their shared column)."""
+    g, changes = design.geometry, perturbation.rib_changes()
+    parts = np.array([part for _, _, part in design.layout.rib_segments(g)])
+    deviation, mean = np.zeros_like(changes), {}
+    for part in np.unique(parts):
+        on = parts == part
+        part_mean = changes[on].mean(axis=0)
+        deviation[on] = changes[on] - part_mean
+        mean.update({n: getattr(g, n) + d for n, d in zip(RIB_DIMENSIONS[part], part_mean)})
+    changed = design.with_geometry(dataclasses.replace(g, base_thickness=g.base_thickness + perturbation.base_thickness,
+                                                       **mean))
+    mesh = changed.layout.shell_mesh(changed)
+    nodes = mesh.nodes.copy()
+    for part in np.unique(parts):
+        elements = np.flatnonzero((mesh.part == part) & (mesh.rib >= 0))
+        dz = node_average(mesh, elements, deviation[mesh.rib[elements], 1])
+        if dz.any():
+            nodes[:, 2] += height_slope(changed, mesh, RIB_DIMENSIONS[part][1]) * dz
+    return changed, dataclasses.replace(mesh, nodes=nodes), rib_dimensions(changed, mesh) + deviation
+
+
+def as_built_matrices(design, perturbation: Perturbation, file="<memory>"):
+    """(K, M, mesh) of the as-built structure (module doc); `file` names the tolerance file in payload errors."""
+    changed, mesh, ribs = as_built_mesh(design, perturbation)
+    K, M = assemble(mesh.nodes, mesh.quads,
+                    magnet_sections(changed, mesh, [a.magnet_mass for a in perturbation.arrays], ribs))
+    if perturbation.payload is not None:
+        M = M + payload_mass(mesh, perturbation.payload, file)
+    return K, M, mesh
+
+
 def as_built_model(design, perturbation: Perturbation, nominal_model, file="<memory>"):
     """The free-free modal model of the as-built structure (the nominal one if the sample does not change
     the structure); `file` names the tolerance file in payload errors."""
     if not perturbation.changes_structure:
         return nominal_model
-    g = design.geometry
-    changed = design.with_geometry(dataclasses.replace(
-        g, **{n: getattr(g, n) + dv for n, dv in perturbation.sections.changes().items()}))
-    mesh = changed.layout.shell_mesh(changed)
-    K, M = assemble(mesh.nodes, mesh.quads, magnet_sections(changed, mesh, [a.magnet_mass for a in perturbation.arrays]))
-    if perturbation.payload is not None:
-        M = M + payload_mass(mesh, perturbation.payload, file)
+    K, M, mesh = as_built_matrices(design, perturbation, file)
     return modal_from_matrices(K, M, mesh.nodes, mesh.quads, mesh.part, max(design.control.n_modes, MIN_MODES),
-                               mesh.base_quads, changed.layout.size / 2)
+                               mesh.base_quads, design.layout.size / 2)
 
 
 def as_built_instruments(design, perturbation: Perturbation):

@@ -8,8 +8,10 @@ in, so a Monte Carlo on a cluster gives exactly the serial result. A Perturbatio
 dataclass: the worst sample of a run is written with `dump_perturbation` and read back with
 `load_perturbation` (stage_sim.robust applies it to the true plant).
 
-Sections: the FE model has one section per part (layouts, fem.assembly), so a sample changes every
-rib of a kind by the same drawn amount (a batch offset of the cutting, not rib-to-rib scatter).
+Sections: each rib of the layout (an entry of `layout.rib_segments`, cut on its own by the waterjet) gets
+its own drawn width and height change, with the 1-sigma of its part's theta_p names (fem.assembly.
+RIB_DIMENSIONS); the base plate (one rolled sheet) one thickness change. stage_sim.robust builds the
+as-built FE model with a section per rib.
 """
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import ModelError
+from .fem.assembly import RIB_DIMENSIONS
 from .instruments import array_names, sensor_names
 from .paths import MODELS_DIR
 from .schema import dump, load_table, param, read_toml
@@ -58,8 +61,8 @@ class ArrayTolerance:
 
 @dataclass(frozen=True)
 class Sections:
-    """The cross_diagonal family's section parameters (theta_p): 1-sigma in a tolerance file, the drawn
-    change in a Perturbation."""
+    """1-sigma errors of the section parameters (theta_p) of both layout families; a family uses those of
+    its own parameters (the orthogonal grid has no diagonal ribs). Each rib is drawn on its own."""
 
     base_thickness: float = param("base plate thickness (sheet of 0.5-0.8 mm, EN 485-4: +-0.05 mm; "
                                   "3 sigma = 0.045 mm)", "m", -1e-3, 1e-3)
@@ -100,14 +103,17 @@ class Tolerances:
 
     def check_design(self, design) -> None:
         """ModelError (naming this file) if the tolerances do not fit the design: every theta_p parameter
-        needs a section tolerance below a tenth of its value (a positive section at 10 sigma); a payload
-        must sit over the stage."""
-        names = set(design.geometry.names())
+        must be the base thickness or a rib dimension (what a sample changes) and needs a section
+        tolerance below a tenth of its value (a positive section at 10 sigma); a payload must sit over the
+        stage."""
+        names = design.geometry.names()
         given = self.sections.changes()
-        if set(given) != names:
-            raise ModelError(self.path, "sections", sorted(given), f"the design's theta_p parameters {sorted(names)}")
-        for name, sigma in given.items():
-            value = getattr(design.geometry, name)
+        drawn = {"base_thickness", *(n for dims in RIB_DIMENSIONS.values() for n in dims)}
+        if not set(names) <= drawn & set(given):
+            raise ModelError(self.path, "sections", sorted(given),
+                             f"1-sigma errors of the design's theta_p parameters {sorted(names)}")
+        for name in names:
+            sigma, value = given[name], getattr(design.geometry, name)
             if sigma > value / 10:
                 raise ModelError(self.path, f"sections.{name}", sigma,
                                  f"at most a tenth of {design.path}'s {name} = {value:g} m")
@@ -146,6 +152,13 @@ class ArrayError:
 
 
 @dataclass(frozen=True)
+class RibError:
+    rib: int = param("the rib: its index in the layout's rib_segments", "", 0, 2**31 - 1)
+    width: float = param("change of the rib's width", "m", -1e-3, 1e-3)
+    height: float = param("change of the rib's height", "m", -1e-3, 1e-3)
+
+
+@dataclass(frozen=True)
 class Perturbation:
     """The errors of one as-built stage (stage_sim.robust.as_built_blocks applies them)."""
 
@@ -153,19 +166,26 @@ class Perturbation:
     index: int = param("sample index within that run", "", 0, 2**31 - 1)
     sensors: tuple[SensorError, ...] = param("per-sensor errors")
     arrays: tuple[ArrayError, ...] = param("per-array errors")
-    sections: Sections = param("change of each section parameter")
+    base_thickness: float = param("change of the base plate thickness", "m", -1e-3, 1e-3)
+    ribs: tuple[RibError, ...] = param("per-rib section errors, in the order of the layout's rib_segments")
     payload: Payload | None = param("the payload carried", default=None)
 
     @property
     def changes_structure(self) -> bool:
         """True if the FE model of the stage changes (sections, magnet masses or a payload)."""
-        return (any(v != 0.0 for v in self.sections.changes().values()) or self.payload is not None
-                or any(a.magnet_mass != 1.0 for a in self.arrays))
+        return (self.base_thickness != 0.0 or any(r.width != 0.0 or r.height != 0.0 for r in self.ribs)
+                or self.payload is not None or any(a.magnet_mass != 1.0 for a in self.arrays))
+
+    def rib_changes(self) -> np.ndarray:
+        """(R, 2) change of each rib's (width, height) (m)."""
+        return np.array([[r.width, r.height] for r in self.ribs]).reshape(-1, 2)
 
     def check_design(self, design, file) -> None:
-        """ModelError if the sensor and array names are not the design's."""
+        """ModelError if the sensor and array names are not the design's or the ribs not its layout's."""
+        ribs = list(range(len(design.layout.rib_segments(design.geometry))))
         for key, mine, theirs in (("sensors", [s.name for s in self.sensors], list(sensor_names(design))),
-                                  ("arrays", [a.name for a in self.arrays], list(array_names(design)))):
+                                  ("arrays", [a.name for a in self.arrays], list(array_names(design))),
+                                  ("ribs", [r.rib for r in self.ribs], ribs)):
             if mine != theirs:
                 raise ModelError(file, key, mine, f"the {key} of {design.path}: {theirs}")
 
@@ -202,8 +222,13 @@ def draw(tolerances: Tolerances, design, seed: int, index: int) -> Perturbation:
                                  vector([at.tilt * tilt_x, at.tilt * tilt_y, at.yaw * yaw]),
                                  float(1.0 + at.remanence * remanence), float(at.gap * gap),
                                  float(1.0 + at.magnet_mass * mass)))
-    sections = Sections(**{n: float(s * rng.standard_normal()) for n, s in tolerances.sections.changes().items()})
-    return Perturbation(seed, index, tuple(sensors), tuple(arrays), sections, tolerances.payload)
+    sigma = tolerances.sections.changes()
+    base = float(sigma["base_thickness"] * rng.standard_normal())
+    ribs = []
+    for r, (_, _, part) in enumerate(design.layout.rib_segments(design.geometry)):
+        (w, h), (dw, dh) = RIB_DIMENSIONS[part], rng.standard_normal(2)
+        ribs.append(RibError(r, float(sigma[w] * dw), float(sigma[h] * dh)))
+    return Perturbation(seed, index, tuple(sensors), tuple(arrays), base, tuple(ribs), tolerances.payload)
 
 
 def nominal_perturbation(design, payload=None) -> Perturbation:

@@ -31,12 +31,34 @@ def part_sections(design, mesh):
     magnet = [Layer(-t / 2 - tm, -t / 2, mg.youngs_modulus * mg.array_modulus_factor, mg.poisson_ratio,
                     mg.density)] + base
     out = {BASE: laminate(base), MAGNET: laminate(magnet)}
-    for part, L in mesh.rib_lengths.items():
-        w, h = (getattr(g, name) for name in RIB_DIMENSIONS[part])
-        shell_volume = w * (h + t / 2) * L
-        true_volume = max(w * h * L - mesh.crossings[part] * h, 0.0)
-        out[part] = laminate([Layer(-w / 2, w / 2, E, nu, rho * true_volume / shell_volume)])
+    for part in mesh.rib_lengths:
+        out[part] = rib_laminate(design, mesh, part, *(getattr(g, name) for name in RIB_DIMENSIONS[part]))
     return out
+
+
+def rib_laminate(design, mesh, part, w, h):
+    """laminate() of a rib strip of `part` with width w and height h (m): the strip of part_sections, its
+    density scaled by true / shell volume per unit length, (w h - o h) / (w (h + t/2)), o the part's
+    crossing overlap area per unit rib length (mesh.crossings / mesh.rib_lengths)."""
+    al, t = design.stage_material, design.geometry.base_thickness
+    overlap = mesh.crossings[part] / mesh.rib_lengths[part]
+    density = al.density * max(w * h - overlap * h, 0.0) / (w * (h + t / 2))
+    return laminate([Layer(-w / 2, w / 2, al.youngs_modulus, al.poisson_ratio, density)])
+
+
+def rib_dimensions(design, mesh) -> np.ndarray:
+    """(R, 2) (width, height) of each rib of the layout (m; R = mesh.rib.max() + 1), its part's theta_p."""
+    g = design.geometry
+    out = np.zeros((mesh.rib.max() + 1, 2))
+    for r, part in rib_parts(mesh).items():
+        out[r] = [getattr(g, name) for name in RIB_DIMENSIONS[part]]
+    return out
+
+
+def rib_parts(mesh) -> dict:
+    """{rib index: part tag} of the mesh's ribs."""
+    on = mesh.rib >= 0
+    return dict(zip(mesh.rib[on].tolist(), mesh.part[on].tolist()))
 
 
 def assemble(nodes, quads, sections):
@@ -74,9 +96,19 @@ class Assembler:
         return tuple(out)
 
 
-def stage_sections(design, mesh):
-    table = part_sections(design, mesh)
-    return stack_sections([table[p] for p in mesh.part])
+def section_list(design, mesh, ribs=None, table=None):
+    """laminate() tuple per element: the part's (`table`, default part_sections), each rib's element with its
+    own (width, height) from `ribs` (R, 2) (m; default rib_dimensions: every rib of a part alike)."""
+    table = part_sections(design, mesh) if table is None else table
+    if ribs is None:
+        return [table[p] for p in mesh.part]
+    per_rib = {r: rib_laminate(design, mesh, part, *ribs[r]) for r, part in rib_parts(mesh).items()}
+    return [per_rib[r] if r >= 0 else table[p] for p, r in zip(mesh.part.tolist(), mesh.rib.tolist())]
+
+
+def stage_sections(design, mesh, ribs=None):
+    """fem.shell.Sections of the stage's elements (section_list)."""
+    return stack_sections(section_list(design, mesh, ribs))
 
 
 def stage_matrices(design, mesh, assembler=None):
