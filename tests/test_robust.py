@@ -305,3 +305,99 @@ def test_robust_tuning_meets_the_bound_at_the_percentile(coarse, coarse_model, h
     for v in variants:
         assert _python_control_peak(dataclasses.replace(v, controllers=tuple(pids))) <= 2.2 * (1 + 1e-6)
     assert summary["variants"] == 3 and summary["unstable_variants"] == 0
+
+
+# ----------------------------------------------------------------------------------------------
+# per-rib section scatter
+# ----------------------------------------------------------------------------------------------
+def _with_ribs(design, changes, base=0.0):
+    """The nominal perturbation with rib r's (width, height) changed by changes[r] (default none) (m)."""
+    from stage_sim.tolerances import RibError
+
+    p = nominal_perturbation(design)
+    ribs = tuple(RibError(e.rib, *changes.get(e.rib, (0.0, 0.0))) for e in p.ribs)
+    return dataclasses.replace(p, base_thickness=base, ribs=ribs)
+
+
+@pytest.mark.parametrize("family_file", ["stage_proposed.toml", "stage_grid_proposed.toml"])
+def test_equal_per_rib_changes_are_the_per_part_design(family_file):
+    """Every rib of a part changed alike (and the base): the as-built K, M and nodes are those of the design
+    with the changed theta_p (the per-part path, fem.assembly.stage_matrices) to round-off (relative 1e-14:
+    the same sums, the part means of equal floats may differ in the last bit)."""
+    from stage_sim.config import load_design
+    from stage_sim.fem.assembly import RIB_DIMENSIONS, stage_matrices
+    from stage_sim.paths import model_path
+    from stage_sim.robust import as_built_matrices
+
+    design = load_design(model_path(family_file)).with_mesh(element_size=0.02)
+    per_part = {2: (2.0e-5, -3.0e-5), 3: (1.0e-5, 4.0e-5)}  # RIB, DIAGONAL: (width, height) changes
+    segments = design.layout.rib_segments(design.geometry)
+    p = _with_ribs(design, {r: per_part[part] for r, (_, _, part) in enumerate(segments)}, base=1e-5)
+    K, M, mesh = as_built_matrices(design, p)
+    g = design.geometry
+    changes = {"base_thickness": 1e-5, **{n: d for part in {s[2] for s in segments}
+                                          for n, d in zip(RIB_DIMENSIONS[part], per_part[part])}}
+    changed = design.with_geometry(dataclasses.replace(g, **{n: getattr(g, n) + d for n, d in changes.items()}))
+    reference = changed.layout.shell_mesh(changed)
+    K2, M2 = stage_matrices(changed, reference)
+    np.testing.assert_allclose(mesh.nodes, reference.nodes, rtol=0, atol=1e-14 * changed.layout.size)
+    assert abs(K - K2).max() <= 1e-14 * abs(K2).max() and abs(M - M2).max() <= 1e-14 * abs(M2).max()
+
+
+def test_one_rib_changed_moves_that_rib_only_and_mirrors(coarse, coarse_model):
+    """A rib 0.1 mm taller: its top nodes rise by 0.1 mm (the shared corner columns by half, the average of
+    the two ribs there), no other node moves. The same width change dw on the frame rib at x = -half and
+    on the one at x = +half: the same mass and frequencies (mirror images, relative 1e-9: two eigensolves)
+    and opposite centre-of-mass x. The true volume grows by h dw (L - n w), n the perpendicular ribs it
+    crosses (their w x w squares are already counted); the model adds the strip h L dw at x = +half and
+    takes the crossings off all ribs alike (symmetric about the centre), so M c_x = rho h L dw half
+    (relative 1e-3: both first order in dw, the rest ~1e-5)."""
+    from stage_sim.robust import as_built_mesh
+
+    segments = coarse.layout.rib_segments(coarse.geometry)
+    half = coarse.layout.size / 2
+    left = next(r for r, (a, b, _) in enumerate(segments) if a[0] == b[0] == -half)
+    right = next(r for r, (a, b, _) in enumerate(segments) if a[0] == b[0] == half)
+    _, mesh, ribs = as_built_mesh(coarse, _with_ribs(coarse, {left: (0.0, 1e-4)}))
+    dz = mesh.nodes[:, 2] - coarse.layout.shell_mesh(coarse).nodes[:, 2]
+    moved = np.abs(dz) > 1e-12
+    assert np.all(np.abs(mesh.nodes[moved, 0] + half) < 1e-12)  # only the rib at x = -half
+    top = mesh.nodes[moved, 2].max()
+    assert dz[moved & (mesh.nodes[:, 2] == top)].max() == pytest.approx(1e-4, rel=1e-9)
+    assert ribs[left, 1] == pytest.approx(coarse.geometry.rib_height + 1e-4, rel=1e-12)
+    dw = 3e-5
+    a, b = (as_built_model(coarse, _with_ribs(coarse, {r: (dw, 0.0)}), coarse_model) for r in (left, right))
+    np.testing.assert_allclose(a.frequencies_hz, b.frequencies_hz, rtol=1e-9)
+    assert a.mass == pytest.approx(b.mass, rel=1e-12) and a.center_of_mass[0] == pytest.approx(-b.center_of_mass[0])
+    rho, h, w, L = coarse.stage_material.density, coarse.geometry.rib_height, coarse.geometry.rib_width, 2 * half
+    crossed = sum(s[1] == e[1] for s, e, part in segments if part == 2)  # the ribs along x
+    assert b.mass - coarse_model.mass == pytest.approx(rho * h * dw * (L - crossed * w), rel=1e-3)
+    assert b.center_of_mass[0] * b.mass == pytest.approx(rho * h * L * dw * half, rel=1e-3)
+
+
+def test_asymmetric_rib_splits_a_degenerate_pair_as_perturbation_theory_says(coarse, coarse_model):
+    """The cross-diagonal stage is symmetric under the quarter turn, so it has degenerate mode pairs (the
+    first at 610 Hz on this mesh, split 2e-13). All ribs 10 um wider: the pair stays degenerate (1e-9).
+    Only the centre rib along x 10 um wider: it splits, and both frequencies are those of first-order
+    degenerate perturbation theory, lambda + eig(Phi^T (dK - lambda dM) Phi) over the pair Phi (5 % of
+    the split: second-order terms from the next mode, 1.3 % away)."""
+    from stage_sim.fem.assembly import stage_matrices
+    from stage_sim.robust import as_built_matrices
+
+    lam = coarse_model.omegas ** 2
+    pair = next(k for k in range(1, coarse_model.n_modes - 1) if lam[k + 1] - lam[k] < 1e-9 * lam[k])
+    segments = coarse.layout.rib_segments(coarse.geometry)
+    dw = 1e-5
+    alike = as_built_model(coarse, _with_ribs(coarse, {r: (dw, 0.0) for r in range(len(segments))}), coarse_model)
+    l2 = alike.omegas ** 2
+    assert l2[pair + 1] - l2[pair] < 1e-9 * l2[pair]
+    centre = next(r for r, (a, b, part) in enumerate(segments) if a[1] == b[1] == 0.0 and part == 2)
+    p = _with_ribs(coarse, {centre: (dw, 0.0)})
+    K, M, _ = as_built_matrices(coarse, p)
+    K0, M0 = stage_matrices(coarse, coarse.layout.shell_mesh(coarse))
+    Phi = coarse_model.shapes[:, pair:pair + 2]
+    predicted = lam[pair] + np.linalg.eigvalsh(Phi.T @ ((K - K0) - lam[pair] * (M - M0)) @ Phi)
+    actual = as_built_model(coarse, p, coarse_model).omegas[pair:pair + 2] ** 2
+    split = predicted[1] - predicted[0]
+    assert split > 1e-3 * lam[pair]  # a real split, far above the nominal 2e-13
+    np.testing.assert_allclose(actual, predicted, rtol=0, atol=0.05 * split)
