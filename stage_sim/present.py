@@ -80,6 +80,9 @@ def table2_families_markdown(pairs):
     for ch in ("x", "y", "theta_y", "theta_z", "q1"):
         ours = [cell("{:.1f}", r["bandwidth_hz"].get(ch)) for _, r in columns]
         lines.append(f"| {ch} bandwidth [Hz] | " + " | ".join(ours + ["-", "-"]) + " |")
+    robust = [r.get("robustness") for _, r in columns]
+    if all(robust):
+        lines.extend(robustness_rows(robust))
     for label, pair in flat.items():
         b, p = pair["baseline"], pair["proposed"]
         lines.append("")
@@ -89,6 +92,45 @@ def table2_families_markdown(pairs):
                      f"computation delay), {p['z_bandwidth_sampling_only_hz'] / b['z_bandwidth_sampling_only_hz']:.2f} "
                      f"with sampling only (paper 2.4).")
     return "\n".join(lines)
+
+
+def robustness_rows(figures) -> list:
+    """Table 2 lines of robust.robustness figures, one per column (the captions state samples, seed,
+    tolerance file, bound and percentile)."""
+    first = figures[0]
+
+    def section(title):
+        return f"| *{title}* |" + " |" * (len(figures) + 2)
+
+    def row(label, values):
+        return f"| {label} | " + " | ".join([*values, "-", "-"]) + " |"
+
+    def peak(v):
+        return "unstable" if v is None else f"{v:.2f}"
+
+    def robust(f, text):
+        return text(f["robust"]) if f["robust"]["met"] else "not met"
+
+    def lowest(r):
+        bw = r["bandwidth_hz"]
+        return f"{min(bw.values()):.1f} ({min(bw, key=bw.get)})"
+
+    return [section(f"as-built stages: {first['samples']} samples of {first['tolerances_file'].split('/')[-1]} "
+                    f"(seed {first['seed']}), nominal (eq. 8) tuning:"),
+            row("unstable samples (95 % interval)",
+                [f"{f['unstable']}/{f['samples']} ({f['probability_unstable_ci95'][0] * 100:.0f}-"
+                 f"{f['probability_unstable_ci95'][1] * 100:.0f} %)" for f in figures]),
+            row("MIMO sensitivity peak over the samples, median / max",
+                [f"{peak(f['mimo_ms']['median'])} / {peak(f['mimo_ms']['max'])}" for f in figures]),
+            section(f"robust tuning: MIMO sensitivity peak <= the design's bound ("
+                    + "/".join(sorted({f"{f['bound']:g}" for f in figures})) + f") at the {first['percentile']:g}th "
+                    "percentile of those samples:"),
+            row("robust z bandwidth [Hz]", [robust(f, lambda r: f"{r['bandwidth_hz']['z']:.1f}") for f in figures]),
+            row("robust theta_x bandwidth [Hz]",
+                [robust(f, lambda r: f"{r['bandwidth_hz']['theta_x']:.1f}") for f in figures]),
+            row("robust: lowest channel bandwidth [Hz]", [robust(f, lowest) for f in figures]),
+            row("robust: nominal MIMO sensitivity peak", [robust(f, lambda r: peak(r["nominal_mimo_ms"]))
+                                                           for f in figures])]
 
 
 def write_table2(out_dir, rows):

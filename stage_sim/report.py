@@ -16,6 +16,8 @@ from .io import write_text
 from .paths import model_path, scenario_path
 from .pipeline import evaluate, modal_model
 from .present import metrics_table, write_table2_families
+from .robust import ROBUST_PERCENTILE, cached_robustness
+from .tolerances import load_tolerances
 
 DESIGNS = ("baseline", "proposed")
 # layout family -> its committed (baseline, proposed) co-design results; the first pair runs the scenarios
@@ -25,6 +27,8 @@ FAMILIES = {"cross_diagonal": ("stage_baseline.toml", "stage_proposed.toml"),
 # which misses the frequency bound: how far off is reported beside the widened one of Table 2
 BOUNDED_BASELINES = {"orthogonal_grid": "stage_grid_baseline_6mm.toml"}
 SCENARIOS = ("step_move", "scan_move")
+ROBUST_SAMPLES = 10  # as-built samples per design behind Table 2's robustness rows (seed ROBUST_SEED)
+ROBUST_SEED = 0
 
 
 def bound_check(design, widened) -> dict:
@@ -58,9 +62,27 @@ def diagram_picture(out: Path, design, hardware, blocks) -> Path:
     return path
 
 
-def run_report(out_dir="out", hardware_path=None, redo_codesign=False, progress=print) -> Path:
+def robustness_text(samples, seed) -> str:
+    """The report's paragraph defining Table 2's robustness rows."""
+    return (f"Robustness rows: {samples} as-built stages per design drawn from models/tolerances.toml (seed {seed}; "
+            "sensor and array position, tilt and gain errors, force constants, each rib's width and height, "
+            "base thickness, magnet masses) under the design's nominal controllers, decoupling and commutation "
+            "(`stage-sim robust`). Unstable samples: the count with its Clopper-Pearson 95 % interval. "
+            "Robust bandwidth: the channel bandwidths (0 dB crossover, hardware timing) after `--tuning robust` "
+            "re-tunes the loops so that the MIMO sensitivity peak meets the design's bound at the "
+            f"{ROBUST_PERCENTILE:g}th percentile over those samples: the bandwidth that comes with the "
+            "sensitivity bound held on the as-built stages rather than on the nominal one. The figures are "
+            "cached by a hash of design, hardware, tolerances, seed and sample count; `stage-sim robust` gives "
+            "the full distributions.")
+
+
+def run_report(out_dir="out", hardware_path=None, redo_codesign=False, progress=print,
+               robust_samples=ROBUST_SAMPLES, connect=None) -> Path:
     """The main job; redo_codesign re-optimizes every family's pair first (and rewrites their model
-    files; the narrower-bounded baselines of BOUNDED_BASELINES are not re-run)."""
+    files; the narrower-bounded baselines of BOUNDED_BASELINES are not re-run). Table 2's robustness rows
+    use `robust_samples` as-built stages per design on a Dask client from `connect()` (default: a
+    LocalCluster, cluster.dask_client), opened only for designs not in the cache."""
+    from .cluster import dask_client
     from .control.loops import loop_gains
     from .simulate import run_scenario
     from .viz.figures import plot_loop_gains, plot_mode_shapes
@@ -85,6 +107,11 @@ def run_report(out_dir="out", hardware_path=None, redo_codesign=False, progress=
     evals = {f: {n: evaluate(d, hardware, sampling_only=True, progress=progress) for n, d in pair.items()}
              for f, pair in designs.items()}
     checks = [bound_check(d, evals[f]["baseline"]) for f, d in bounded.items()]
+    flat = [ev for pair in evals.values() for ev in pair.values()]
+    robust = cached_robustness(flat, hardware, load_tolerances(), robust_samples, ROBUST_SEED, progress,
+                               connect or (lambda: dask_client(say=progress)))
+    for ev, figures in zip(flat, robust):
+        ev.row["robustness"] = figures
     table2 = write_table2_families(out, {f: {n: ev.row for n, ev in pair.items()} for f, pair in evals.items()},
                                    checks)
     lines = ["# stage-sim report", "",
@@ -97,7 +124,7 @@ def run_report(out_dir="out", hardware_path=None, redo_codesign=False, progress=
                          for f, pair in designs.items())
              + " (and the frame). Does the paper's mass cut come back when the baseline may not use diagonal "
              "ribs?", "",
-             table2.strip(), ""]
+             table2.strip(), "", robustness_text(robust_samples, ROBUST_SEED), ""]
     curves, loop_lines, shapes = [], [], []
     for pair in evals.values():
         for ev in pair.values():

@@ -229,6 +229,7 @@ class Context:
     tolerances: Tolerances
     seed: int
     omega: np.ndarray  # common grid of the Bode envelopes (rad/s)
+    keep_plant: bool = False  # evaluate_sample also returns the as-built DiscretePlant ("plant")
 
 
 def envelope_grid(blocks) -> np.ndarray:
@@ -263,7 +264,8 @@ def evaluate_sample(context: Context, index: int) -> dict:
     with one_blas_thread():
         p = draw(context.tolerances, context.blocks.design, context.seed, index)
         blocks = as_built_blocks(context.blocks, context.model, p, context.tolerances.path)
-        return {"index": index, **loop_figures(blocks, context.omega)}
+        return {"index": index, **loop_figures(blocks, context.omega),
+                **({"plant": blocks.plant} if context.keep_plant else {})}
 
 
 def replay(blocks, model, perturbation, omega=None) -> dict:
@@ -390,3 +392,85 @@ def write_robust(out_dir, result, design, tolerances) -> list:
         plot_envelope(Path(tmp, files[2]), result)
         Path(tmp, files[3]).write_text(dump_perturbation(worst, header))
     return [str(Path(out_dir, f)) for f in files]
+
+
+# ----------------------------------------------------------------------------------------------
+# Table 2's robustness rows (the report), cached on disk
+# ----------------------------------------------------------------------------------------------
+ROBUST_PERCENTILE = 90.0  # percentile of the robust tuning behind Table 2's robust bandwidth
+UNCACHED_SOURCES = ("viz", "present.py", "report.py", "cli.py")  # presentation only: not in the cache key
+
+
+def robustness(blocks, model, tolerances: Tolerances, samples: int, seed: int = 0, client=None, say=None,
+               percentile: float = ROBUST_PERCENTILE) -> dict:
+    """Table 2's robustness figures of the tuned nominal loop `blocks` (eq. 8) over `samples` as-built stages
+    (indices 0.. of `seed`): the unstable count with its Clopper-Pearson 95 % interval and the MIMO peak
+    over the samples, at nominal tuning; and the robust bandwidths: each channel's bandwidth (Hz) after
+    tune_mimo meets the design's bound on the MIMO peak at `percentile` over the same samples ("met":
+    False and the reason when no tightening of the channels' SISO bounds reaches it). JSON types."""
+    from .present import jsonable
+
+    tolerances.check_design(blocks.design)
+    omega = envelope_grid(blocks)
+    context = Context(blocks, model, tolerances, seed, omega, keep_plant=True)
+    results = map_ordered(evaluate_sample, range(samples), client, (context,), say, f"{blocks.design.name} samples")
+    variants = [dataclasses.replace(blocks, plant=r.pop("plant")) for r in results]
+    summary = summarize(loop_figures(blocks, omega), results)
+    bound = blocks.design.control.max_sensitivity
+    try:
+        with one_blas_thread():
+            pids, _, tuned = tune_mimo(blocks, bound, variants, percentile)
+    except ModelError as exc:
+        robust = {"met": False, "reason": exc.allowed}
+    else:
+        figures = loop_figures(dataclasses.replace(blocks, controllers=tuple(pids)), omega)
+        robust = {"met": True, "mimo_ms_at_percentile": tuned["mimo_ms"], "nominal_mimo_ms": figures["mimo_ms"],
+                  "bandwidth_hz": {k: v["bandwidth_hz"] for k, v in figures["channels"].items()}}
+    return jsonable({"samples": samples, "seed": seed, "percentile": percentile, "bound": bound,
+                     "tolerances_file": tolerances.path, "unstable": summary["unstable"],
+                     "probability_unstable_ci95": summary["probability_unstable_ci95"],
+                     "mimo_ms": summary["mimo_ms"], "robust": robust})
+
+
+def robustness_key(design, hardware, tolerances: Tolerances, samples: int, seed: int, percentile: float) -> str:
+    """Hash of everything the robustness figures depend on: the design, hardware and tolerances (their
+    contents, not their paths), seed, samples, percentile and the stage_sim source (but UNCACHED_SOURCES)."""
+    import hashlib
+    import json
+
+    src = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in sorted(src.rglob("*.py")):
+        if f.relative_to(src).parts[0] not in UNCACHED_SOURCES:
+            h.update(f.read_bytes())
+    contents = [{k: v for k, v in dataclasses.asdict(x).items() if k not in ("path", "name")}
+                for x in (design, hardware, tolerances)]
+    h.update(json.dumps([contents, samples, seed, percentile], sort_keys=True, default=str).encode())
+    return h.hexdigest()[:24]
+
+
+def cached_robustness(evaluations, hardware, tolerances: Tolerances, samples: int, seed: int = 0, say=None,
+                      connect=None, percentile: float = ROBUST_PERCENTILE) -> list:
+    """[robustness(...)] of each pipeline Evaluation, read from <cache>/robust/<robustness_key>.json where
+    there; the others run on one Dask client from `connect()` (a context manager, e.g. a
+    cluster.dask_client; None: serially), opened only if something is missing, and are stored."""
+    import contextlib
+    import json
+
+    from .io import write_text
+    from .paths import cache_dir
+
+    say = say or (lambda msg: None)
+    paths = [cache_dir() / "robust" / f"{robustness_key(ev.design, hardware, tolerances, samples, seed, percentile)}.json"
+             for ev in evaluations]
+    out = [json.loads(p.read_text()) if p.is_file() else None for p in paths]
+    missing = [i for i, r in enumerate(out) if r is None]
+    if missing:
+        say(f"[robust] {samples} as-built samples (seed {seed}) of "
+            + ", ".join(evaluations[i].design.name for i in missing) + " (cached after this run) ...")
+        with connect() if connect else contextlib.nullcontext() as client:
+            for i in missing:
+                ev = evaluations[i]
+                out[i] = robustness(ev.blocks, ev.model, tolerances, samples, seed, client, say, percentile)
+                write_text(paths[i], json.dumps(out[i], indent=1, allow_nan=False))
+    return out

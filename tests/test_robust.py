@@ -63,9 +63,18 @@ def _tolerance_text(**replace):
 # ----------------------------------------------------------------------------------------------
 # the tolerance file
 # ----------------------------------------------------------------------------------------------
-def test_shipped_tolerances_fit_both_designs(proposed_design, baseline_design):
-    for design in (proposed_design, baseline_design):
+def test_shipped_tolerances_fit_both_designs_of_both_families(proposed_design, baseline_design):
+    """Both families' committed designs (report.FAMILIES); a sample has one error per rib of the layout."""
+    from stage_sim.config import load_design
+    from stage_sim.paths import model_path
+    from stage_sim.report import FAMILIES
+    from stage_sim.tolerances import draw
+
+    for design in [load_design(model_path(f)) for pair in FAMILIES.values() for f in pair]:
         SHIPPED.check_design(design)
+        p = draw(SHIPPED, design, 0, 0)
+        assert [r.rib for r in p.ribs] == list(range(len(design.layout.rib_segments(design.geometry))))
+        p.check_design(design, "sample.toml")
     assert SHIPPED.payload is None and SHIPPED.sensors.gain == 0.01
 
 
@@ -401,3 +410,45 @@ def test_asymmetric_rib_splits_a_degenerate_pair_as_perturbation_theory_says(coa
     split = predicted[1] - predicted[0]
     assert split > 1e-3 * lam[pair]  # a real split, far above the nominal 2e-13
     np.testing.assert_allclose(actual, predicted, rtol=0, atol=0.05 * split)
+
+
+# ----------------------------------------------------------------------------------------------
+# Table 2's robustness rows
+# ----------------------------------------------------------------------------------------------
+def test_table2_robustness_rows_come_from_the_monte_carlo_and_the_cache(tmp_path, coarse, coarse_model, hardware,
+                                                                        baseline_design):
+    """The report's path (robust.cached_robustness, serial here) on a coarse pair, two samples of seed 5:
+    the unstable count and MIMO peaks are those of `stage-sim robust` (run_robust, the same samples); the
+    robust tuning meets a bound of 2.2 at the percentile (2.0 is out of reach on this mesh, see
+    test_robust_tuning_meets_the_bound_at_the_percentile); a second call reads the cache without
+    computing; Table 2 shows the rows with these numbers."""
+    from stage_sim import paths
+    from stage_sim.pipeline import evaluate
+    from stage_sim.present import table2_families_markdown
+    from stage_sim.robust import cached_robustness
+
+    base = baseline_design.with_mesh(element_size=0.02).with_control(max_sensitivity=2.2)
+    design = coarse.with_control(max_sensitivity=2.2)
+    evals = [evaluate(base, hardware, sampling_only=True),
+             evaluate(design, hardware, model=coarse_model, sampling_only=True)]
+    paths.set_cache_dir(tmp_path)
+    try:
+        figures = cached_robustness(evals, hardware, SHIPPED, 2, seed=5)
+        again = cached_robustness(evals, hardware, SHIPPED, 2, seed=5,
+                                  connect=lambda: pytest.fail("cached figures were computed again"))
+    finally:
+        paths.set_cache_dir(None)
+    assert again == figures and len(list((tmp_path / "robust").glob("*.json"))) == 2
+    direct = run_robust(design, hardware, SHIPPED, 2, seed=5, model=coarse_model)
+    mine = figures[1]
+    assert mine["unstable"] == direct["unstable"] and mine["mimo_ms"] == direct["mimo_ms"]
+    robust = mine["robust"]
+    assert robust["met"] and robust["mimo_ms_at_percentile"] <= 2.2 and mine["bound"] == 2.2
+    assert set(robust["bandwidth_hz"]) == set(evals[1].blocks.channels)
+    rows = {n: {**ev.row, "robustness": f} for n, ev, f in zip(("baseline", "proposed"), evals, figures)}
+    md = table2_families_markdown({"coarse": rows})
+    line = next(t for t in md.splitlines() if t.startswith("| robust z bandwidth [Hz]"))
+    assert line.startswith(f"| robust z bandwidth [Hz] | {figures[0]['robust']['bandwidth_hz']['z']:.1f} | "
+                           f"{robust['bandwidth_hz']['z']:.1f} |")
+    assert "2 samples of tolerances.toml (seed 5)" in md
+    assert f"| unstable samples (95 % interval) | {figures[0]['unstable']}/2" in md
