@@ -106,9 +106,9 @@ def section_list(design, mesh, ribs=None, table=None):
     return [per_rib[r] if r >= 0 else table[p] for p, r in zip(mesh.part.tolist(), mesh.rib.tolist())]
 
 
-def stage_sections(design, mesh, ribs=None):
-    """fem.shell.Sections of the stage's elements (section_list)."""
-    return stack_sections(section_list(design, mesh, ribs))
+def stage_sections(design, mesh):
+    """fem.shell.Sections of the stage's elements (section_list, every rib of a part alike)."""
+    return stack_sections(section_list(design, mesh))
 
 
 def stage_matrices(design, mesh, assembler=None):
