@@ -279,9 +279,12 @@ def _python_control_peak(blocks):
 
 def test_mimo_aware_tuning_meets_the_bound_by_python_control(coarse, coarse_model, hardware):
     """Eq. (8) alone leaves the MIMO peak above 2; tune_mimo brings it to <= 2 (python-control's own
-    S, relative 1e-6 as in tests/test_control.py), the closed loop stays stable."""
+    S, relative 1e-6 as in tests/test_control.py), the closed loop stays stable, and no channel is
+    tighter than it needs to be: loosening any tightened channel's SISO bound by RELAX_STEP again puts
+    the MIMO peak above 2 (python-control)."""
+    from stage_sim.control.frequency import frequency_grid
     from stage_sim.control.loops import loop_blocks
-    from stage_sim.control.tuning import closed_loop_radius, tune_mimo
+    from stage_sim.control.tuning import RELAX_STEP, closed_loop_radius, tune_channel, tune_mimo
 
     blocks = loop_blocks(coarse, hardware, coarse_model)
     bound = coarse.control.max_sensitivity
@@ -290,6 +293,15 @@ def test_mimo_aware_tuning_meets_the_bound_by_python_control(coarse, coarse_mode
     tuned = dataclasses.replace(blocks, controllers=tuple(pids))
     assert _python_control_peak(tuned) <= bound * (1 + 1e-6)
     assert summary["mimo_ms"] <= bound and closed_loop_radius(blocks, pids) < 1.0
+    tightened = [k for k, c in enumerate(blocks.channels) if summary["siso_bounds"][c] < bound]
+    assert tightened
+    for k in tightened:
+        pid, _ = tune_channel(blocks, k, min(bound, summary["siso_bounds"][blocks.channels[k]] / RELAX_STEP),
+                              frequency_grid(blocks))
+        if pid is not None:
+            looser = list(pids)
+            looser[k] = pid
+            assert _python_control_peak(dataclasses.replace(blocks, controllers=tuple(looser))) > bound * (1 - 1e-6)
 
 
 def test_robust_tuning_meets_the_bound_at_the_percentile(coarse, coarse_model, hardware):

@@ -30,6 +30,7 @@ from .siso import PID, digital_response, discrete_state_space, unit_gain_respons
 
 GAIN_FACTORS = np.geomspace(0.4, 1.6, 25)
 BOUND_STEP = 0.96  # factor on a channel's SISO bound per MIMO-aware step
+RELAX_STEP = 0.98  # factor by which the relaxing pass loosens one channel's bound back, per try
 MIN_BOUND = 1.1  # lowest SISO bound the MIMO-aware tuning tries (the design-file floor of max_sensitivity)
 INVOLVED = 0.3  # a channel carries the MIMO peak if its singular-vector entry is >= this share of the largest
 
@@ -126,18 +127,20 @@ def tune_mimo(blocks, ms_max, variants=(), percentile=100.0):
     """Tune the channels of `blocks` so that the MIMO sensitivity peak is <= ms_max on the nominal
     plant (variants empty), or at `percentile` (nearest rank, unstable = infinite) over `variants`
     (LoopBlocks of as-built plants under the same T_y, T_u). Returns (pids, reports, summary); the
-    summary has the SISO bound used per channel, the achieved peak and the steps taken. A channel whose
-    bound cannot be tightened (no stable loop meets it, or below MIN_BOUND) keeps its controller; ModelError
-    naming the design's control.max_sensitivity when every channel that carries the peak is there."""
+    summary has the SISO bound used per channel, the achieved peak and the steps taken.
+
+    Tightening: from eq. 8, every channel that carries the peak is re-tuned to a SISO bound BOUND_STEP
+    tighter until the peak meets ms_max. Relaxing: then one channel at a time, each tightened bound is
+    loosened back by RELAX_STEP as long as the peak still meets ms_max (the common steps overshoot: the
+    bandwidth falls steeply with the bound). A channel whose bound cannot be tightened (no stable loop
+    meets it, or below MIN_BOUND) keeps its controller; ModelError naming the design's
+    control.max_sensitivity when every channel that carries the peak is there."""
     cases = list(variants) or [blocks]
     grids = [frequency_grid(b) for b in cases]
     plants = [b.frequency_response(w) for b, w in zip(cases, grids)]
     omega = frequency_grid(blocks)
-    pids, reports = tune_all(blocks, ms_max)
-    bounds = [ms_max] * blocks.n_c
-    floor = set()  # channels whose SISO bound cannot be tightened further
-    steps = 0
-    while True:
+
+    def peak_at_percentile(pids):
         evals = []
         for b, w, G in zip(cases, grids, plants):
             C = np.stack([digital_response(c, w, b.dt) for c in pids], axis=1)
@@ -146,8 +149,14 @@ def tune_mimo(blocks, ms_max, variants=(), percentile=100.0):
             evals.append({**e, "stable": stable, "value": e["peak"] if stable else np.inf})
         values = np.array([e["value"] for e in evals])
         rank = min(len(values) - 1, int(np.ceil(percentile / 100.0 * len(values))) - 1)
-        order = np.argsort(values, kind="stable")
-        at = evals[order[max(rank, 0)]]
+        return evals[np.argsort(values, kind="stable")[max(rank, 0)]], evals
+
+    pids, reports = tune_all(blocks, ms_max)
+    bounds = [ms_max] * blocks.n_c
+    floor = set()  # channels whose SISO bound cannot be tightened further
+    steps = 0
+    while True:
+        at, evals = peak_at_percentile(pids)
         if at["value"] <= ms_max:
             break
         weight = np.maximum(np.abs(at["u"]), np.abs(at["v"]))
@@ -166,6 +175,22 @@ def tune_mimo(blocks, ms_max, variants=(), percentile=100.0):
             bounds[k] *= BOUND_STEP
             pids[k], reports[k] = pid, rep
         steps += 1
+    relaxed = True
+    while relaxed:
+        relaxed = False
+        for k in range(blocks.n_c):
+            if bounds[k] >= ms_max:
+                continue
+            trial = min(ms_max, bounds[k] / RELAX_STEP)
+            pid, rep = tune_channel(blocks, k, trial, omega)
+            if pid is None:
+                continue
+            candidate = list(pids)
+            candidate[k] = pid
+            at_k, evals_k = peak_at_percentile(candidate)
+            if at_k["value"] <= ms_max:
+                pids, reports[k], bounds[k], at, evals, relaxed = candidate, rep, trial, at_k, evals_k, True
+                steps += 1
     summary = {"percentile": percentile, "variants": len(variants), "mimo_ms": float(at["value"]), "steps": steps,
                "siso_bounds": dict(zip(blocks.channels, bounds)),
                "unstable_variants": int(sum(not e["stable"] for e in evals))}
