@@ -241,12 +241,15 @@ def cmd_simulate(args):
                          "are named <scenario>_<design name>)")
     _check_output(f"{args.out}/{settings.name}.png", (".png",), "--out")
     _precheck_scenario(settings, designs, hardware)
+    if not 1 <= args.log_every <= 10000:
+        raise ModelError("<command line>", "--log-every", args.log_every, "an integer number of periods, 1 to 10000")
     if args.meshcat:
         from .viz.meshcat_view import check_port
 
         check_port(args.port)
     evals = [evaluate(d, hardware, progress=_progress) for d in designs]
-    results = run_scenario(settings, evals, hardware, args.out, progress=_progress, structure=args.structure)
+    results = run_scenario(settings, evals, hardware, args.out, progress=_progress, structure=args.structure,
+                           log_every=args.log_every)
     _progress(f"[{settings.name}] wrote {args.out}/{settings.name}_*.npz/.csv/_metrics.json and "
               f"{args.out}/{settings.name}.png")
     for name, m in results.items():
@@ -588,7 +591,9 @@ def build_parser():
     _playback_options(sm)
     sm.add_argument("--structure", choices=["blocks", "fused"], default="blocks",
                     help="Diagram structure: blocks = the paper's Fig. 3 as named systems (default); fused = "
-                         "the fast path (one controller LinearSystem, one actuator step), equal to round-off")
+                         "the fast path (the whole loop as one system, one logger), equal to round-off")
+    sm.add_argument("--log-every", type=int, default=1, metavar="N",
+                    help="log every N-th controller period (1-10000; default 1: every period)")
     sm.add_argument("--meshcat", action="store_true", help="play the last design's run in Meshcat afterwards")
     _json_option(sm)
     sm.set_defaults(func=cmd_simulate)

@@ -477,16 +477,17 @@ def plot_data(log, name):
             "deflection": q @ blocks.plant.plant.S_eta[:, 6:].T}
 
 
-def scenario_from_settings(settings, blocks, structure="blocks", disturbance=None) -> Scenario:
+def scenario_from_settings(settings, blocks, structure="blocks", disturbance=None, log_every=1) -> Scenario:
     """The Scenario of a settings file (scenarios/*.toml) for tuned blocks."""
     from .setpoints import profile_from_settings
 
     profile = profile_from_settings(settings, blocks.channels, blocks.dt)
     return Scenario(settings.name, settings.duration, profile, settings.actuators, settings.noise,
-                    settings.quantization, settings.seed, structure=structure, disturbance=disturbance)
+                    settings.quantization, settings.seed, structure=structure, disturbance=disturbance,
+                    log_every=log_every)
 
 
-def run_scenario(settings, evaluations, hardware, out_dir, progress=None, structure="blocks"):
+def run_scenario(settings, evaluations, hardware, out_dir, progress=None, structure="blocks", log_every=1):
     """Run a scenario settings file on each evaluated design (pipeline.Evaluation, distinct names); save
     npz/CSV/metrics per design and one PNG; returns {name: metrics}."""
     from .viz.figures import plot_run
@@ -501,7 +502,7 @@ def run_scenario(settings, evaluations, hardware, out_dir, progress=None, struct
     with output_set(out_dir) as tmp:  # every file of the run appears together, or none
         for ev in evaluations:
             design, blocks = ev.design, ev.blocks
-            scenario = scenario_from_settings(settings, blocks, structure)
+            scenario = scenario_from_settings(settings, blocks, structure, log_every=log_every)
             if progress:
                 progress(f"[{settings.name}] {design.name}: simulating {settings.duration:.3f} s at "
                          f"{1 / blocks.dt:.0f} Hz ({settings.actuators} actuators) ...")

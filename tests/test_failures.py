@@ -47,6 +47,9 @@ def test_bad_channel_port_and_out(tmp_path, capsys):
     code, _, err = run_cli(["simulate", str(settings), "--design", PROPOSED, "--meshcat", "--port", "80",
                             "--out", str(tmp_path / "o")], capsys)
     assert code == 2 and "1024..65535" in err
+    code, _, err = run_cli(["simulate", str(settings), "--design", PROPOSED, "--log-every", "0",
+                            "--out", str(tmp_path / "o")], capsys)
+    assert code == 2 and "'--log-every' = 0" in err and "1 to 10000" in err and "tuning" not in err
 
 
 def test_same_design_name_twice_is_refused_before_work(tmp_path, capsys):
