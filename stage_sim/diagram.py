@@ -34,7 +34,7 @@ from .setpoints import Profile
 from .systems import loop as blocks_lib
 
 ACTUATOR_MODES = ("nonlinear", "linear")
-FAST_BATCH = 10  # controller periods per Python callback on the nonlinear fast path (~5 us of call overhead each)
+FAST_BATCH = 25  # controller periods per Python callback on the nonlinear fast path (~5 us of call overhead each)
 STRUCTURES = ("blocks", "fused")
 
 

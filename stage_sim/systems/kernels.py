@@ -19,8 +19,10 @@ from numba import njit
 
 from ..forcemap import evaluate_into, min_norm_currents
 
+FAST = {"reassoc", "contract"}  # LLVM may reorder sums and fuse multiply-adds (SIMD); NaN and inf checks kept
 
-@njit(cache=True)
+
+@njit(cache=True, fastmath=FAST)
 def chain_step(force, motion, amp, out_wrench, out_telemetry, out_amp,
                coefficients, grid, frames, map_law, park, wavenumber, gap0,
                full, probe, step, decay, kp, ki, resistance, lim_i, lim_v, substeps):
@@ -122,7 +124,7 @@ def chain_step(force, motion, amp, out_wrench, out_telemetry, out_amp,
     return -1
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def readout(y, w, sigma, low, high, resolution, out):
     """sensors.SensorModel.read(y + sigma w): clip to the measuring range, quantize to the resolution."""
     for i in range(y.shape[0]):
@@ -130,7 +132,7 @@ def readout(y, w, sigma, low, high, resolution, out):
         out[i] = np.round(v / resolution[i]) * resolution[i]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _sparse_times(indptr, indices, data, x, out, add):
     """out (+)= A x for A in CSR form (scipy.sparse.csr_matrix fields); `add` keeps out's values."""
     for r in range(indptr.shape[0] - 1):
@@ -140,7 +142,7 @@ def _sparse_times(indptr, indices, data, x, out, add):
         out[r] = acc
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def loop_steps(x, out, rows, k, n_steps, every, noise, reference, feedforward, disturbance,
                Ad_ptr, Ad_idx, Ad_val, Bw, gd, C_s, Ca_ptr, Ca_idx, Ca_val, Ac, Bs, Cu, Ds,
                sigma, low, high, resolution,
@@ -173,7 +175,7 @@ def loop_steps(x, out, rows, k, n_steps, every, noise, reference, feedforward, d
     return -1
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def loop_step(x, out, k, noise, reference, feedforward, disturbance,
               Ad_ptr, Ad_idx, Ad_val, Bw, gd, C_s, Ca_ptr, Ca_idx, Ca_val, Ac, Bs, Cu, Ds,
               sigma, low, high, resolution,
