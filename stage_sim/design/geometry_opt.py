@@ -182,9 +182,10 @@ def optimize_geometry(design, n_controlled, omega_low, omega_high, algorithm="LN
     start, with at most START_BUDGET evaluations: NLopt scales its initial step (COBYLA's trust region)
     to the box, so a start at or near an optimum is recognized in a few dozen FE solves (started at its
     own optimum over the whole range, COBYLA circled the active frequency constraints until the
-    300-evaluation limit). Only if that solution is infeasible or lies on a face of the box that is not
-    a bound does a search over the whole range follow, from it, with the rest of max_eval (FE solves
-    cached across both). start_radius >= 0.5 searches the whole range at once."""
+    300-evaluation limit). If that solution is infeasible or lies on a face of the box that is not a
+    bound, the start is not near an optimum: the search over the whole range follows from the start
+    with max_eval evaluations, the path it takes without the box (FE solves cached across both; at
+    most START_BUDGET more in all). start_radius >= 0.5 searches the whole range at once."""
     from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue, InitializeAutoDiff
     from pydrake.solvers import MathematicalProgram, NloptSolver, SolverOptions
 
@@ -301,8 +302,8 @@ def optimize_geometry(design, n_controlled, omega_low, omega_high, algorithm="LN
         on_face = ((u - box[0] < room) & (box[0] > 0)) | ((box[1] - u < room) & (box[1] < 1))
         ev = problem.evaluate(theta_of(u))
         inside = not on_face.any() and bool(np.all(problem.constraint_values(ev) <= 1e-3))
-        if not inside and problem.fe_solves < max_eval:
-            result, u = search(*whole, u, max_eval - problem.fe_solves)
+        if not inside:  # not near an optimum: the whole-range search from the start, as without the box
+            result, u = search(*whole, u_start, max_eval)
     else:
         result, u = search(*whole, u_start, max_eval)
     wall = time.perf_counter() - t0
