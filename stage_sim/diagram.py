@@ -171,19 +171,21 @@ def build_closed_loop(design, hardware, scenario: Scenario, blocks):
     if fused:  # the whole loop as one system, its state logged; the named signals = M state + N tracks
         if dist is None and not linear:  # the Python loop always takes a disturbance track
             dist = np.zeros((T, blocks.plant.plant.B_wrench.shape[1]))
-        info["tracks"] = np.hstack([w, reference, ff] + ([] if dist is None else [dist]))
+        tracks = {"noise": w, "reference": reference, "feedforward": ff, "disturbance": dist}
+        info["tracks"] = np.hstack([v for v in tracks.values() if v is not None])
         if linear:
             loop = blocks_lib.closed_loop(blocks, sensors.noise_rms, b, disturbance=dist is not None)
             sp = blocks_lib.setpoints(profile.times, w, reference, ff, b, nest=False)
             b.Connect(sp.GetOutputPort("all"), loop.GetInputPort("setpoints"))
             if dist is not None:
-                b.Connect(_track_source(b, profile.times, dist), loop.GetInputPort("disturbance"))
+                b.Connect(blocks_lib.track_source(profile.times, dist, b, "disturbance").get_output_port(0),
+                          loop.GetInputPort("disturbance"))
             state, info["plant"] = loop.GetOutputPort("state"), loop.GetSubsystemByName("state")
             info["log_map"] = {"loop": loop.log_map + (1, 1)}
             info["initial_state"] = lambda x_p, x_a, x_c: [np.concatenate([x_p, x_a, x_c])]
             info["periods_per_update"] = 1
         else:
-            state = _fused_nonlinear(b, design, hardware, blocks, readout, info, scenario.log_every)
+            state = _fused_nonlinear(b, design, hardware, blocks, readout, tracks, info, scenario.log_every)
         logs = {"loop": LogVectorOutput(state, b, info["periods_per_update"] * blocks.dt)}
         info.update(closed_loop=True, log_layout={"loop": plant_layout + inputs_layout + act_layout})
     else:
@@ -193,7 +195,8 @@ def build_closed_loop(design, hardware, scenario: Scenario, blocks):
         wrench = logs.pop("wrench")
         info["log_layout"] = {"plant": plant_layout, "controller_input": inputs_layout, "actuator": act_layout}
         if dist is not None:
-            wrench = _add_disturbance(b, wrench, _track_source(b, profile.times, dist))
+            wrench = _add_disturbance(b, wrench, blocks_lib.track_source(profile.times, dist, b, "disturbance")
+                                      .get_output_port(0))
         b.Connect(wrench, plant.GetInputPort("wrench"))
         logs = {name: LogVectorOutput(port, b, blocks.dt) for name, port in logs.items()}
         info.update(plant=plant.GetSubsystemByName("modal_dynamics"), closed_loop=False)
@@ -202,24 +205,19 @@ def build_closed_loop(design, hardware, scenario: Scenario, blocks):
     return diagram, logs, info
 
 
-def _fused_nonlinear(b, design, hardware, blocks, sensors, info, every):
+def _fused_nonlinear(b, design, hardware, blocks, sensors, tracks, info, every):
     """Fast path, nonlinear actuators: the whole loop as one Python block "loop.dynamics"
     (systems.actuators.NonlinearLoop: plant, read-out, controllers, actuator chain), FAST_BATCH periods
     (rounded up to a multiple of `every`) per update; its logged-rows port."""
     from .systems.actuators import NonlinearLoop
 
     n_s, n_c = blocks.n_s, blocks.n_c
-    tracks = info["tracks"]
-    names = ("noise", "reference", "feedforward", "disturbance")
-    cuts = np.cumsum([0, n_s, n_c, n_c, tracks.shape[1] - n_s - 2 * n_c])
     batch = every * -(-FAST_BATCH // every)
-    loop = b.AddSystem(NonlinearLoop(design, hardware, blocks, sensors,
-                                     {k: tracks[:, cuts[i]:cuts[i + 1]] for i, k in enumerate(names)}, batch, every))
+    loop = b.AddSystem(NonlinearLoop(design, hardware, blocks, sensors, tracks, batch, every))
     loop.set_name("loop.dynamics")
-    cp = blocks.plant.plant
-    outputs = np.vstack([cp.C_sensors, cp.C_arrays, cp.C_modal])
+    n_tracks = info["tracks"].shape[1]
     info.update(plant=loop, actuators={"loop": loop}, periods_per_update=batch,
-                log_map={"loop": loop.log_map(tracks.shape[1], n_s + np.arange(2 * n_c), outputs)
+                log_map={"loop": loop.log_map(n_tracks, n_s + np.arange(2 * n_c), blocks_lib.plant_outputs(blocks))
                                   + (loop.rows_per_update, every)},
                 initial_state=lambda x_p, x_a, x_c: loop.initial_state(x_p, x_c, blocks.actuator_bank()[2] @ x_a))
     return loop.GetOutputPort("rows")
@@ -322,18 +320,6 @@ def _disturbance_track(design, disturbance, profile, n_f):
     if not np.all(np.isfinite(values)):
         raise ModelError("<scenario>", "disturbance", "non-finite", "the disturbance must return finite forces (N)")
     return values @ channel_wrench(design).T
-
-
-def _track_source(b, times, values):
-    """Output port of a C++ TrajectorySource (first-order hold) of (T, n) samples at `times`."""
-    from pydrake.systems.primitives import TrajectorySource
-    from pydrake.trajectories import PiecewisePolynomial
-
-    if len(times) < 2:
-        times, values = np.array([0.0, 1.0]), np.vstack([values, values])
-    src = b.AddSystem(TrajectorySource(PiecewisePolynomial.FirstOrderHold(times, values.T)))
-    src.set_name("disturbance")
-    return src.get_output_port(0)
 
 
 def _add_disturbance(b, wrench, disturbance):

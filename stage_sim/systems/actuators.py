@@ -249,11 +249,10 @@ class NonlinearLoop(LeafSystem):
         self.sizes = {"plant": p.Ad.shape[0], "controllers": Ac.shape[0], "amplifiers": 2 * m.n_phases,
                       "measurements": ns, "wrench": m.n_wrench, "currents": m.n_phases, "voltages": m.n_phases,
                       "saturated": m.n_phases}
-        logged = [k for k in self.sizes if k not in ("controllers", "amplifiers")]
-        self.row = {k: self.sizes[k] for k in logged}  # one logged row, in order
+        self.row_width = sum(self.sizes.values()) - self.sizes["controllers"] - self.sizes["amplifiers"]
         self.rows_per_update = batch // every
         self._loop = self.DeclareDiscreteState(sum(self.sizes.values()))
-        self._rows = self.DeclareDiscreteState(self.rows_per_update * sum(self.row.values()))
+        self._rows = self.DeclareDiscreteState(self.rows_per_update * self.row_width)
         self.DeclareStateOutputPort("rows", self._rows)
         self.DeclarePeriodicDiscreteUpdateEvent(batch * self.dt, 0.0, self._update)
 
@@ -286,7 +285,7 @@ class NonlinearLoop(LeafSystem):
         reference, feedforward, wrench, currents, voltages, saturated] = M row + N tracks, tracks = [noise,
         reference, feedforward, disturbance] (n_tracks columns; reference and feedforward at
         `reference_columns`)."""
-        n, npl, ns = sum(self.row.values()), self.sizes["plant"], self.sizes["measurements"]
+        n, npl, ns = self.row_width, self.sizes["plant"], self.sizes["measurements"]
         plant = np.hstack([outputs, np.zeros((outputs.shape[0], n - npl))])
         gap = np.zeros((len(reference_columns), n))
         M = np.vstack([plant, np.eye(n)[npl:npl + ns], gap, np.eye(n)[npl + ns:]])

@@ -70,12 +70,28 @@ def plant_output_groups(blocks) -> dict[str, tuple[str, ...]]:
             "modal_coordinates": coords + tuple(f"{c}.rate" for c in coords)}
 
 
+def plant_outputs(blocks) -> np.ndarray:
+    """(rows of plant_output_groups, n_x): the modal plant's stacked outputs C x (sensor readings, array
+    motion, modal coordinates and rates)."""
+    p = blocks.plant.plant
+    return np.vstack([p.C_sensors, p.C_arrays, p.C_modal])
+
+
+def track_source(times, values, parent, name):
+    """A C++ TrajectorySource (first-order hold) named `name` of (T, n) samples at `times` (s)."""
+    if len(times) < 2:
+        times, values = np.array([0.0, 1.0]), np.vstack([values, values])
+    src = parent.AddSystem(TrajectorySource(PiecewisePolynomial.FirstOrderHold(times, values.T)))
+    src.set_name(name)
+    return src
+
+
 def modal_plant(blocks, parent, nest=True) -> Group:
     """Group "modal_plant": the sampled plant (AffineSystem "modal_dynamics", plant.ModalPlant), input
     `wrench` (6A, instruments.wrench_names); outputs `sensor_readings` (S, filtered, m), `array_motion` (6A), `modal_coordinates`
     (2 n_eta) and `outputs` (all three stacked, for one logger)."""
     p = blocks.plant
-    C = np.vstack([p.plant.C_sensors, p.plant.C_arrays, p.plant.C_modal])
+    C = plant_outputs(blocks)
     g = Group(parent, "modal_plant", nest)
     B = p.Bd_wrench
     sys = g.add(AffineSystem(p.Ad, B, p.gd, C, np.zeros((C.shape[0], B.shape[1])), np.zeros(C.shape[0]), p.dt),
@@ -91,11 +107,10 @@ def setpoints(times, noise, reference, feedforward, parent, nest=True) -> Group:
     """Diagram "setpoints": one C++ TrajectorySource (first-order hold) of the pre-drawn unit sensor noise
     (T, S), the controller reference (T, n_c) and the feedforward efforts (T, n_c); outputs `noise`,
     `reference`, `feedforward`, and `all` (the three stacked)."""
-    values = np.hstack([noise, reference, feedforward])
-    if len(times) < 2:
-        times, values = np.array([0.0, 1.0]), np.vstack([values, values])
     g = Group(parent, "setpoints", nest)
-    src = g.add(TrajectorySource(PiecewisePolynomial.FirstOrderHold(times, values.T)), "trajectory")
+    src = track_source(times, np.hstack([noise, reference, feedforward]), g.builder,
+                       "trajectory" if nest else "setpoints.trajectory")
+    g.systems["trajectory"] = src
     if nest:  # the structured Diagram uses the parts; the fast path only the stacked vector
         _split(g, src.get_output_port(0), [noise.shape[1], reference.shape[1], feedforward.shape[1]],
                ["noise", "reference", "feedforward"])
