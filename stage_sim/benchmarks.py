@@ -176,9 +176,10 @@ def bench_playback(design_path, repeat=3):
 
 def bench_codesign(design_path, repeat=1):
     """Geometry optimization (eq. 1) started from the committed designs as a user would (the given one
-    and the committed baseline of its layout family): wall time, FE solves and mass with COBYLA, with the
-    first search in a box around the start (the default) and over the whole range at once (the former
-    behaviour) in the same run, and SLSQP from the given design."""
+    and the committed baseline of its layout family): wall time, FE solves and mass with COBYLA in the
+    same run as (a) the default: first search in a box around the start, warm-started FE reanalysis;
+    (b) the box with a cold solve per evaluation; (c) the former behaviour: the whole range at once,
+    cold solves; and SLSQP from the given design."""
     from .config import load_design
     from .design.geometry_opt import optimize_geometry
     from .paths import model_path
@@ -187,21 +188,64 @@ def bench_codesign(design_path, repeat=1):
     design = load_design(design_path)
     baseline = load_design(model_path(FAMILIES[design.layout.family][0]))
     out = {"case": "codesign_geometry", "design": str(design_path), "baseline": str(baseline.path)}
-    runs = [(d, "LN_COBYLA", radius) for d in (baseline, design) for radius in (None, 1.0)] + [(design, "LD_SLSQP", None)]
-    for d, alg, radius in runs:
+    variants = {"": {}, ".cold_solves": {"reanalysis": False},
+                ".whole_range_start.cold_solves": {"start_radius": 1.0, "reanalysis": False}}
+    runs = [(d, "LN_COBYLA", v) for d in (baseline, design) for v in variants] + [(design, "LD_SLSQP", "")]
+    for d, alg, v in runs:
         c = d.control
-        extra = {} if radius is None else {"start_radius": radius}
-        r = optimize_geometry(d, c.controlled_modes, c.omega_low, c.omega_high, algorithm=alg, max_eval=300, **extra)
-        key = f"{d.name}.{alg}" + ("" if radius is None else ".whole_range_start")
-        out[key] = {"wall_time_s": r.wall_time, "fe_solves": r.fe_solves, "gradient_passes": r.gradient_solves,
-                    "mass_kg": r.mass, "start_mass_kg": r.history[0][1], "start_worst_constraint": float(np.max(r.history[0][2])),
-                    "feasible": r.feasible, "message": r.message}
+        r = optimize_geometry(d, c.controlled_modes, c.omega_low, c.omega_high, algorithm=alg, max_eval=300,
+                              **variants[v])
+        out[f"{d.name}.{alg}{v}"] = {
+            "wall_time_s": r.wall_time, "fe_solves": r.fe_solves, "gradient_passes": r.gradient_solves,
+            "fe_paths": r.fe_paths, "mass_kg": r.mass, "start_mass_kg": r.history[0][1],
+            "start_worst_constraint": float(np.max(r.history[0][2])), "feasible": r.feasible, "message": r.message}
     for d in (baseline, design):
-        new, old = out[f"{d.name}.LN_COBYLA"], out[f"{d.name}.LN_COBYLA.whole_range_start"]
-        out[f"{d.name}.wall_time_ratio_box_to_whole_range"] = new["wall_time_s"] / old["wall_time_s"]
-    total = sum(out[f"{d.name}.LN_COBYLA"]["wall_time_s"] for d in (baseline, design))
-    total_old = sum(out[f"{d.name}.LN_COBYLA.whole_range_start"]["wall_time_s"] for d in (baseline, design))
-    return {**out, "both_designs_wall_time_ratio": total / total_old, "goal_ratio": 0.5}
+        t = {v: out[f"{d.name}.LN_COBYLA{v}"]["wall_time_s"] for v in variants}
+        out[f"{d.name}.wall_time_ratio_reanalysis_to_cold"] = t[""] / t[".cold_solves"]
+        out[f"{d.name}.wall_time_ratio_to_former"] = t[""] / t[".whole_range_start.cold_solves"]
+    total = {v: sum(out[f"{d.name}.LN_COBYLA{v}"]["wall_time_s"] for d in (baseline, design)) for v in variants}
+    return {**out, "both_designs_wall_time_ratio": total[""] / total[".whole_range_start.cold_solves"],
+            "both_designs_ratio_reanalysis_to_cold": total[""] / total[".cold_solves"], "goal_ratio": 0.5}
+
+
+def bench_fe_reanalysis(design_path, repeat=5, n_modes=10, steps=(0.002, 0.02)):
+    """Warm-started FE reanalysis (fem.reanalysis) against the cold ARPACK solve, in the same run: along a
+    sequence of 1 + `repeat` designs, each a random relative step of up to `step` in every geometry
+    parameter from the previous one (an optimizer's or sampler's sequence), the geometry optimizer's
+    solve (6 + n_modes pairs) timed both ways on each design; medians over the warm solves, the
+    largest frequency deviation from the cold solve, the warm/cold counts."""
+    from .config import load_design
+    from .design.geometry_opt import Problem
+    from .fem.modal import solve_modes
+    from .fem.reanalysis import Reanalysis
+    from .geometry import build_shell_mesh
+
+    design = load_design(design_path)
+    problem = Problem(design, 0, 1.0, 1.0, n_modes=n_modes, reanalysis=False)
+    out = {"case": "fe_reanalysis", "design": str(design_path), "n_modes": n_modes, "warm_solves": repeat}
+    for step in steps:
+        rng = np.random.default_rng(3)
+        theta, ra = design.geometry.vector(), Reanalysis(problem.order)
+        warm, cold, dev, iters = [], [], 0.0, []
+        for i in range(repeat + 1):
+            mesh = build_shell_mesh(problem.design_at(theta))
+            (K, M), _ = problem._matrices(theta, mesh)
+            t0 = time.perf_counter()
+            lam, _ = ra.solve(K, M, n_modes, mesh.nodes)
+            t1 = time.perf_counter()
+            lc, _ = solve_modes(K, M, n_modes, problem.order)
+            t2 = time.perf_counter()
+            if i:
+                warm.append(t1 - t0)
+                cold.append(t2 - t1)
+                iters.append(ra.iterations)
+                dev = max(dev, float(np.max(np.abs(np.sqrt(lam[6:] / lc[6:]) - 1))))
+            theta = theta * (1 + step * rng.uniform(-1, 1, len(theta)))
+        out[f"step_{step:g}"] = {
+            "warm_s_median": statistics.median(warm), "cold_s_median": statistics.median(cold),
+            "ratio_warm_to_cold": statistics.median(warm) / statistics.median(cold),
+            "max_frequency_deviation": dev, "block_iterations": iters, "paths": dict(ra.stats)}
+    return out
 
 
 def bench_fe_calculix(design_path, repeat=3, n_modes=20):
@@ -230,5 +274,5 @@ def bench_fe_calculix(design_path, repeat=3, n_modes=20):
     return {**out, "calculix_s_median": theirs, "ratio_ours_to_calculix": ours / theirs, "repeat": repeat}
 
 
-CASES = {"fe": bench_fe, "fe_calculix": bench_fe_calculix, "closed_loop": bench_closed_loop, "scan": bench_scan, "playback": bench_playback,
+CASES = {"fe": bench_fe, "fe_reanalysis": bench_fe_reanalysis, "fe_calculix": bench_fe_calculix, "closed_loop": bench_closed_loop, "scan": bench_scan, "playback": bench_playback,
          "codesign": bench_codesign}

@@ -98,21 +98,63 @@ def problem_scales(K, M):
     return float(r.min()), float(r.max())
 
 
+class ShiftedFactor:
+    """Sparse LU of a symmetric A = K - sigma M in a fixed symmetric DOF order `perm` (or SuperLU's COLAMD
+    when perm is None). With the order given and no pivoting (diag_pivot_thresh = 0: the diagonal is
+    taken unless it is exactly zero), A = L D L^T with D = diag(U), so the signs of the pivots give the
+    inertia of A (Sylvester's law). `solve` takes one right-hand side (n,) or a block (n, m); a block costs
+    ~3.5x less per column than single solves (supernodal dense kernels)."""
+
+    def __init__(self, A, perm, sigma):
+        n = A.shape[0]
+        try:
+            if perm is None:
+                self._lu, self._perm, self._inv = splu(A.tocsc()), None, None
+            else:
+                self._perm, self._inv = perm, np.empty_like(perm)
+                self._inv[perm] = np.arange(n)
+                self._lu = splu(A.tocsc()[perm][:, perm].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0,
+                                options={"SymmetricMode": True})
+        except RuntimeError as exc:  # SuperLU: "Factor is exactly singular"
+            raise EigenSolverError(f"K - sigma M (sigma = {sigma:.3g} (rad/s)^2) cannot be factored: {exc}") from None
+        self.shape = (n, n)
+
+    def solve(self, b):
+        if self._perm is None:
+            return self._lu.solve(b)
+        return self._lu.solve(np.asfortranarray(b[self._perm]))[self._inv]
+
+    def negative_pivots(self):
+        """Number of negative eigenvalues of A, or None when it cannot be read off (rows were pivoted)."""
+        if self._perm is None or not np.array_equal(self._lu.perm_r, np.arange(self.shape[0])):
+            return None
+        return int(np.count_nonzero(self._lu.U.diagonal() < 0))
+
+
 def _factor(A, perm, sigma):
     """OPinv = A^-1 as a LinearOperator (sparse LU of A = K - sigma M); perm: symmetric DOF order or None."""
-    n = A.shape[0]
-    try:
-        if perm is None:
-            lu = splu(A.tocsc())
-            return LinearOperator((n, n), matvec=lu.solve, dtype=float)
-        inv = np.empty_like(perm)
-        inv[perm] = np.arange(n)
-        # symmetric positive definite for sigma < 0: no pivoting needed, the order is kept as given
-        lu = splu(A.tocsc()[perm][:, perm].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0,
-                  options={"SymmetricMode": True})
-    except RuntimeError as exc:  # SuperLU: "Factor is exactly singular"
-        raise EigenSolverError(f"K - sigma M (sigma = {sigma:.3g} (rad/s)^2) cannot be factored: {exc}") from None
-    return LinearOperator((n, n), matvec=lambda b: lu.solve(b[perm])[inv], dtype=float)
+    f = ShiftedFactor(A, perm, sigma)
+    return LinearOperator(f.shape, matvec=f.solve, matmat=f.solve, dtype=float)
+
+
+def default_shift(K, M):
+    """Shift-invert point sigma (rad/s)^2 < 0 from the problem's own scales (see SHIFT_FLOOR)."""
+    soft, scale = problem_scales(K, M)
+    return -min(SHIFT_FLOOR * np.finfo(float).eps * scale, SHIFT_SOFT * soft)
+
+
+def dof_order(order):
+    """Symmetric DOF permutation (6 per node) of a node order, or None."""
+    return None if order is None else (6 * np.asarray(order)[:, None] + np.arange(6)).ravel()
+
+
+def check_matrices(K, M):
+    """K, M as CSC; EigenSolverError when either has non-finite entries."""
+    K, M = sp.csc_matrix(K), sp.csc_matrix(M)
+    for name, A in (("K", K), ("M", M)):
+        if not np.all(np.isfinite(A.data)):
+            raise EigenSolverError(f"the {name} matrix has non-finite entries (material data over- or underflow)")
+    return K, M
 
 
 def _shift_invert(K, M, k, sigma, perm, maxiter, m_scale):
@@ -137,7 +179,7 @@ def _shift_invert(K, M, k, sigma, perm, maxiter, m_scale):
     return lam[keep] * abs(sigma), vec[:, keep] / np.sqrt(m_scale)
 
 
-def _check_separation(lam, n_rigid, scale):
+def check_separation(lam, n_rigid, scale):
     """The rigid eigenvalues must be round-off zeros well below the first flexible one."""
     if n_rigid == 0:
         return
@@ -165,13 +207,10 @@ def solve_modes(K, M, n_modes, order=None, n_rigid=6, maxiter=MAX_RESTARTS):
     if isinstance(n_modes, bool) or not isinstance(n_modes, numbers.Integral) or not 1 <= n_modes < n - n_rigid:
         raise ValueError(f"n_modes = {n_modes!r}: need an integer in [1, {n - n_rigid - 1}]")
     k = int(n_modes) + n_rigid
-    K, M = sp.csc_matrix(K), sp.csc_matrix(M)
-    for name, A in (("K", K), ("M", M)):
-        if not np.all(np.isfinite(A.data)):
-            raise EigenSolverError(f"the {name} matrix has non-finite entries (material data over- or underflow)")
-    soft, scale = problem_scales(K, M)
-    sigma = -min(SHIFT_FLOOR * np.finfo(float).eps * scale, SHIFT_SOFT * soft)
-    perm = None if order is None else (6 * np.asarray(order)[:, None] + np.arange(6)).ravel()
+    K, M = check_matrices(K, M)
+    scale = problem_scales(K, M)[1]
+    sigma = default_shift(K, M)
+    perm = dof_order(order)
     m_scale = float(M.diagonal().max())  # > 0: problem_scales found DOFs with mass
     blind = False  # the shift is a guess below a failed one, not derived from eigenvalues found
     for attempt in range(MAX_ATTEMPTS):
@@ -205,7 +244,7 @@ def solve_modes(K, M, n_modes, order=None, n_rigid=6, maxiter=MAX_RESTARTS):
             sigma, blind = -0.01 * first, False
             continue
         break
-    _check_separation(lam, n_rigid, scale)
+    check_separation(lam, n_rigid, scale)
     return lam, vec
 
 
