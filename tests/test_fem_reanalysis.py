@@ -3,6 +3,7 @@ ARPACK solve (modal.solve_modes), the fall-backs, and the Sturm count it relies 
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from stage_sim.design.geometry_opt import Problem
 from stage_sim.fem.modal import ShiftedFactor, dof_order, rigid_body_modes, solve_modes
@@ -67,8 +68,8 @@ def test_warm_solves_match_cold_solves_over_nearby_designs(problem, coarse, step
     ra = Reanalysis(problem.order)
     for i, theta in enumerate(nearby(coarse.geometry.vector(), 6, step)):
         K, M, nodes = system(problem, theta)
-        lam, vec = ra.solve(K, M, N_MODES, nodes)
-        assert ra.last == ("first solve" if i == 0 else "warm")
+        lam, vec = ra.solve(K, M, N_MODES, nodes, theta)
+        assert ra.last == ("first solve" if i == 0 else "warm"), ra.last
         lc, vc = solve_modes(K, M, N_MODES, problem.order)
         f, fc = np.sqrt(lam[6:]), np.sqrt(lc[6:])
         np.testing.assert_allclose(f, fc, rtol=1e-6)
@@ -114,19 +115,52 @@ def test_missed_mode_is_detected_and_solved_cold(problem, coarse, monkeypatch):
     np.testing.assert_allclose(np.sqrt(lam[6:]), np.sqrt(lc[6:]), rtol=1e-9)
 
 
-def test_topology_change_falls_back_to_cold(problem, coarse):
-    """Another mesh (other element size): not the stored sparsity pattern, so a cold solve, equal to
-    solve_modes on that mesh."""
+def test_other_mesh_is_refused_and_another_pattern_is_solved_cold(problem, coarse):
+    """One Reanalysis per mesh topology: a mesh of another size is a clear ValueError; the same size with
+    another sparsity pattern (one added coupling) is solved cold, equal to solve_modes on it."""
     ra = Reanalysis(problem.order)
-    K, M, nodes = system(problem, coarse.geometry.vector())
-    ra.solve(K, M, N_MODES, nodes)
+    theta = coarse.geometry.vector()
+    K, M, nodes = system(problem, theta)
+    ra.solve(K, M, N_MODES, nodes, theta)
     other = Problem(coarse.with_mesh(0.025, 1, 2), 0, 1.0, 1.0, n_modes=N_MODES, reanalysis=False)
-    K2, M2, nodes2 = system(other, coarse.geometry.vector())
-    ra.order, ra.perm = other.order, dof_order(other.order)
-    lam, _ = ra.solve(K2, M2, N_MODES, nodes2)
+    with pytest.raises(ValueError, match="one object per mesh topology"):
+        ra.solve(*system(other, theta)[:2], N_MODES)
+    i, j = 6 * 3 + 2, K.shape[0] - 6 * 3 + 2  # w of two far-apart nodes: structurally zero in K
+    assert K[i, j] == 0
+    E = sp.csc_matrix(([1e-9 * K[i, i]] * 2, ([i, j], [j, i])), shape=K.shape)
+    lam, _ = ra.solve(K + E, M, N_MODES, nodes, theta)
     assert ra.last.startswith("topology changed"), ra.last
-    np.testing.assert_array_equal(lam, solve_modes(K2, M2, N_MODES, other.order)[0])
+    np.testing.assert_array_equal(lam, solve_modes(K + E, M, N_MODES, problem.order)[0])
 
+
+def test_start_is_the_nearest_solved_design(problem, coarse):
+    """A design 10 % away is not warm-started (FAR); one 0.1 % from the first design is, from the first
+    design's block (the last one, 10 % away, would be too far)."""
+    t0 = coarse.geometry.vector()
+    ra = Reanalysis(problem.order)
+    for theta, path in ((t0, "first solve"), (t0 * 1.1, "start too far"), (t0 * 1.001, "warm")):
+        K, M, nodes = system(problem, theta)
+        ra.solve(K, M, N_MODES, nodes, theta)
+        assert ra.last.startswith(path), ra.last
+
+
+def test_transport_improves_the_start_after_a_rib_height_step(problem, coarse):
+    """Rayleigh-Ritz of the previous design's modes on the design with 0.5 % taller ribs (nodes moved):
+    carried to the new node positions, the first flexible eigenvalue's error is over 10x smaller than
+    with the shapes read at the moved nodes as they are (6 % against 0.06 % on the default mesh)."""
+    t0 = coarse.geometry.vector()
+    t1 = t0 * [1.0, 1.005, 1.0, 1.0, 1.0]
+    K0, M0, n0 = system(problem, t0)
+    K1, M1, n1 = system(problem, t1)
+    _, v0 = solve_modes(K0, M0, N_MODES, problem.order)
+    lc = solve_modes(K1, M1, N_MODES, problem.order)[0]
+    errors = []
+    for X in (v0, transport(v0, n0, n1)):
+        X = X.copy()
+        X[:, :6] = rigid_body_modes(n1, np.zeros(3))
+        lam_h = reanalysis._rayleigh_ritz(X, K1 @ X, M1 @ X, X.shape[1])[3]  # the unscaled pencil
+        errors.append(abs(lam_h[6] / lc[6] - 1))
+    assert errors[1] < 0.1 * errors[0], errors
 
 
 def test_transport_carries_rigid_motion_exactly(coarse):

@@ -1,51 +1,58 @@
 """FE reanalysis: the free-free modes of a sequence of nearby designs on one mesh topology (optimizer
-iterates, finite-difference steps, Monte Carlo samples), each solve warm-started from the last one.
+iterates, finite-difference steps), each solve warm-started from an earlier one.
 
     ra = Reanalysis(order)                  # order: node permutation (modal.nested_dissection) or None
-    lam, vec = ra.solve(K, M, n_modes)      # as modal.solve_modes: lowest 6 + n_modes pairs, sorted,
-                                            # vec mass-normalized (N, 6 + n_modes)
+    lam, vec = ra.solve(K, M, n_modes, nodes, point)   # as modal.solve_modes: lowest 6 + n_modes
+                                            # pairs, sorted, vec mass-normalized (N, 6 + n_modes)
     ra.last, ra.stats                       # "warm" or why the cold solve was used; counts
 
 Method: LOBPCG (Knyazev 2001, SIAM J. Sci. Comput. 23:517) on K phi = lambda M phi, started from the
-previous design's p = 6 + n_modes + GUARD Ritz vectors and preconditioned by a stored sparse LU of
-A0 = K0 - sigma M0 (sigma < 0) of an earlier design of the sequence: the numeric factorization is
-reused, not only its ordering and pattern, as long as it keeps the iteration short (else it is renewed
-at the current design, for the next solves). Each iteration: residuals R = K X - M X Lambda of all
-columns, one block solve W = A0^-1 R of the unconverged ones, Rayleigh-Ritz on span[X, W, P].
+p = 6 + n_modes + GUARD Ritz vectors of the nearest of the last KEEP solved designs (carried to this
+design's node positions, `transport`) and preconditioned by a stored sparse LU of A0 = K0 - sigma M0
+(sigma < 0) of an earlier design: the numeric factorization is reused, not only its ordering, while the
+design stays within FAR of it and the iterations stay short (else it is renewed at the current design).
+Each iteration: residuals R = K X - M X Lambda, one block solve W = A0^-1 R of the columns not accepted,
+Rayleigh-Ritz on span[X, W, P] in the A inner product (M is singular).
 
-Acceptance (relative error of each eigenvalue below RTOL): with x M-normalized, mu = lambda - sigma and
-eps^2 = r^T A^-1 r / mu, the Ritz value lies within eps^2 (1 + 1 / g) (relative) of an eigenvalue, g the
-relative gap to the nearest Ritz value outside its cluster (a quadratic residual bound, _error_bounds;
-A^-1 applied as A0^-1, the gaps from Ritz values). Completeness: the LDL^T inertia of
-K - c M, c in a gap of the Ritz values just above the wanted ones, must equal the number of Ritz values
-below c (all accepted), so no mode that the start block missed (a mode crossing in from above) can go
-unnoticed (Sturm sequence check; the one factorization of each warm solve).
+Acceptance (each eigenvalue's relative error bound below RTOL): with x M-normalized, mu = lambda - sigma
+and eps^2 = r^T A^-1 r / mu, the Ritz value lies within eps^2 (1 + 1 / g) (relative) of an eigenvalue,
+g the relative gap to the rest of the spectrum (_error_bounds; A^-1 applied as A0^-1). Completeness and
+the gap above: the LDL^T inertia of K - c M, c just above the wanted Ritz values, must equal the number
+of Ritz values below c (all accepted), so no mode that the start block missed (a mode crossing in from
+above) goes unnoticed, and the next eigenvalue lies above c: the final bounds take c as the nearest
+eigenvalue above (Sturm sequence check; one factorization per warm solve, two if the first count
+disagrees, plus the preconditioner's when it is renewed).
 
-Validity (else the cold solve, modal.solve_modes, is used and named in `last`): same sparsity pattern as
-the stored block, converged within MAX_ITER iterations, shift below the spectrum, the Sturm count.
+Validity (else the cold solve, modal.solve_modes, is used and the reason named in `last`): a start
+within FAR, the same sparsity pattern, converged within MAX_ITER iterations, the first flexible
+eigenvalue above 2 |sigma|, the Sturm count and the bounds with its cut. Mode shapes of a warm solve
+are accurate to ~1e-3 (subspace angle; the cold solve's: ~1e-8): enough for the optimizer's MAC
+tracking (threshold 0.5) and the eigenvalue-sensitivity gradients, not covered by the 1e-6 on the
+frequencies.
 """
 from __future__ import annotations
 
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass
 
 import numpy as np
 
-from .modal import (ShiftedFactor, check_matrices, check_separation, default_shift, dof_order, problem_scales,
+from .modal import (EigenSolverError, ShiftedFactor, check_matrices, check_separation, default_shift, dof_order, problem_scales,
                     rigid_body_modes, solve_modes)
 
 GUARD = 6  # Ritz vectors carried above the wanted ones: they speed up the top wanted ones and give the gap
-RTOL = 1e-6  # accepted relative error bound on each eigenvalue (frequencies: half of it; 1e-6 asked)
+RTOL = 5e-7  # accepted relative error bound on each eigenvalue of the shifted pencil, mu = lambda - sigma:
+# on lambda RTOL (1 + |sigma| / lambda) <= 1.1 RTOL, on the frequencies half of that (1e-6 asked)
 CLUSTERS = (1e-3, 1e-2, 5e-2)  # relative spacings below which Ritz values are taken as one cluster
 GAP = 1e-3  # relative gap between consecutive Ritz values at which the Sturm cut c is placed
 SHIFT_WARM = 0.1  # preconditioner shift sigma = -SHIFT_WARM x the first flexible eigenvalue
 STURM_POINTS = (0.5, 0.2)  # where in the gap above the wanted Ritz values the Sturm count is taken
-STURM_SPAN = 0.02  # ... a gap counted at most this wide (relative to the last wanted eigenvalue)
+STURM_SPAN = 0.1  # ... a gap counted at most this wide (relative to the last wanted eigenvalue)
 FAR = 0.02  # a start whose parameters differ by more (relative) is not tried: 4-6 iterations there, as slow as a cold solve
 KEEP = 16  # solved designs kept as starts (each block ~p N doubles: 4 MB on the default mesh)
 MAX_ITER = 6  # block iterations before giving up on the warm start (then slower than a cold solve)
-RENEW_ITER = 6  # a warm solve that took more iterations renews the stored factorization (next solve)
-DROP = 1e-10  # basis directions whose M-norm^2 is below DROP of the largest are dependent: dropped
+RENEW_ITER = 4  # a warm solve that took more iterations renews the stored factorization (next solve)
+DROP = 1e-10  # basis directions whose A-norm^2 (Gram eigenvalue) is below DROP of the largest: dropped
 
 
 def _rayleigh_ritz(B, KB, MB, p):
@@ -72,19 +79,21 @@ def _rayleigh_ritz(B, KB, MB, p):
     return B @ C, KB @ C, MB @ C, 1.0 / nu - 1.0, C
 
 
-def _error_bounds(mu, eps2):
+def _error_bounds(mu, eps2, above=None):
     """Relative error bound of each Ritz value mu (ascending, > 0) of the pencil (A, M), A SPD, from
     eps2 = r^T A^-1 r / mu of its M-normalized residual r: expanding x in the eigenvectors,
     |mu - mu_j| / mu <= eps2 (1 + 1 / g), g the relative gap to the other eigenvalues. For a cluster of
     Ritz values the sum of their eps2 with the gap to the nearest Ritz value outside it bounds every
     value in it (quadratic residual bound for clusters, Mathias 1998, SIAM J. Matrix Anal. Appl.
-    19:541). Clusters are runs closer than each of CLUSTERS (relative); the smallest bound is kept."""
+    19:541). Clusters are runs closer than each of CLUSTERS (relative); the smallest bound is kept.
+    above: a value (mu units) known to lie at or below every eigenvalue above these Ritz values (the
+    Sturm cut), outside every cluster: gaps are also taken to it."""
     best = np.full(len(mu), np.inf)
     for tol in CLUSTERS:
         label = np.cumsum(np.concatenate([[True], np.diff(mu) > tol * mu[1:]])) - 1
         for c in range(label[-1] + 1):
             inside = label == c
-            other = mu[~inside]
+            other = mu[~inside] if above is None else np.append(mu[~inside], above)
             if len(other) == 0:
                 continue
             gap = np.min(np.abs(other[:, None] - mu[inside][None, :]), axis=0) / mu[inside]
@@ -101,6 +110,24 @@ def transport(X, old, new):
     Y = X.reshape(len(new), 6, -1).copy()
     Y[:, :3] += np.cross(Y[:, 3:], (new - old)[:, :, None], axis=1)
     return Y.reshape(X.shape)
+
+
+def _sturm_point(lam_h, cut, f):
+    """The Sturm cut c (lambda units of the scaled pencil): the fraction f of the gap above the top
+    accepted Ritz value lam_h[cut - 1], counted at most STURM_SPAN wide (the Ritz value above the gap may
+    be a poor upper bound, a guard far from converged)."""
+    top = lam_h[cut - 1]
+    return top + f * min(lam_h[cut] - top, STURM_SPAN * top)
+
+
+def _accepted(mu, eps2, cut, lam_h):
+    """Columns whose error bound is within RTOL: below the cut with the planned Sturm point as the next
+    eigenvalue (as proved after the count), the rest (guards) never; without a cut, by Ritz-value gaps."""
+    if cut is None:
+        return _error_bounds(mu, eps2) <= RTOL
+    conv = np.zeros(len(mu), bool)
+    conv[:cut] = _error_bounds(mu[:cut], eps2[:cut], above=_sturm_point(lam_h, cut, STURM_POINTS[0]) + 1.0) <= RTOL
+    return conv
 
 
 def _distance(a, b):
@@ -132,9 +159,10 @@ class Reanalysis:
     def __init__(self, order=None, n_rigid=6, guard=GUARD):
         self.order, self.perm = order, dof_order(order)
         self.n_rigid, self.guard = n_rigid, guard
-        self._starts = []  # the last KEEP solved designs (_Start), oldest first
+        self._starts = deque(maxlen=KEEP)  # the last KEEP solved designs (_Start), oldest first
         self._pattern = None
-        self._factor = None  # (ShiftedFactor of A0 = (K0 - sigma M0) / (|sigma| m), sigma, m) or None
+        self._first = None  # first flexible eigenvalue of the last solve (rad/s)^2
+        self._factor = None  # (ShiftedFactor of A0 = (K0 - sigma M0) / (|sigma| m), sigma, m, point) or None
         self._renew = True  # factor A at the next warm solve's own design first
         self.last = None
         self.stats = Counter()
@@ -150,6 +178,9 @@ class Reanalysis:
         point: the design's parameters (any vector): the start is the stored design nearest to it in
         the largest relative change (an optimizer returns near earlier iterates); None, the last one."""
         K, M = check_matrices(K, M)
+        if self.perm is not None and len(self.perm) != K.shape[0]:
+            raise ValueError(f"Reanalysis of a {len(self.perm)}-DOF mesh asked for a {K.shape[0]}-DOF one: "
+                             "one object per mesh topology")
         k = self.n_rigid + int(n_modes)
         start = self._nearest(point)
         reason = self._cannot_warm(K, M, k, nodes, start, point)
@@ -159,9 +190,11 @@ class Reanalysis:
                 basis = transport(basis, start.nodes, nodes)
                 basis[:, : self.n_rigid] = rigid_body_modes(nodes, np.zeros(3))[:, : self.n_rigid]
             try:
-                lam, vec, reason = self._warm(K, M, k, basis)
+                lam, vec, reason = self._warm(K, M, k, basis, point)
             except np.linalg.LinAlgError as exc:
-                reason = f"dense linear algebra failed ({exc})"
+                reason = f"dense linear algebra failed: {exc}"
+            except EigenSolverError as exc:  # a singular K - c M, rigid modes not separated
+                reason = f"warm solve failed: {exc.reason}"
             if reason is None:
                 self._keep(point, self._block, nodes)
                 self.last = "warm"
@@ -169,11 +202,12 @@ class Reanalysis:
                 return lam, vec
         self.last = reason
         self.stats["cold"] += 1
-        self.stats[reason.split(":")[0]] += 1
+        self.stats[reason.split(":")[0]] += 1  # the kind of reason (the text before the colon)
         lam, vec = solve_modes(K, M, n_modes, self.order, self.n_rigid)
         rng = np.random.default_rng(54321)  # guard vectors: any start; they improve over the sequence
         if self._pattern is None or not self._same_pattern(K, M):
-            self._starts, self._pattern = [], self._signature(K, M)
+            self._starts.clear()
+            self._pattern = self._signature(K, M)
         self._keep(point, np.hstack([vec, rng.standard_normal((K.shape[0], self.guard))]), nodes)
         self._first = lam[self.n_rigid]
         self._renew = True
@@ -181,8 +215,8 @@ class Reanalysis:
 
     # ------------------------------------------------------------------------------------------
     def _keep(self, point, basis, nodes):
-        point = None if point is None else np.array(point, float)
-        self._starts = [*self._starts[1 - KEEP:], _Start(point, basis, None if nodes is None else np.array(nodes))]
+        self._starts.append(_Start(None if point is None else np.array(point, float), basis,
+                                   None if nodes is None else np.array(nodes)))
 
     def _nearest(self, point):
         if not self._starts:
@@ -211,42 +245,55 @@ class Reanalysis:
             return "node positions: given for one design of the sequence only, or not 6 DOFs per node"
         return None
 
-    def _preconditioner(self, K, M):
-        """The stored factorization, renewed at this design when flagged: (factor, sigma, m_scale)."""
-        if self._renew or self._factor is None:
+    def _preconditioner(self, K, M, point):
+        """The stored factorization (factor, sigma, m_scale), renewed at this design when flagged or when
+        the factor's design is more than FAR from this one (A0^-1 stands for A^-1 in the error bounds)."""
+        far = (point is not None and self._factor is not None and self._factor[3] is not None
+               and _distance(point, self._factor[3]) > FAR)
+        if self._renew or self._factor is None or far:
             # shift: a fraction of the last first flexible eigenvalue (never above the cold solve's shift):
             # the flexible eigenvalues then stay well above the round-off of the rigid ones
             sigma = min(default_shift(K, M), -SHIFT_WARM * self._first)
             m_scale = float(M.diagonal().max())
             A = K * (1.0 / (abs(sigma) * m_scale)) + M * (1.0 / m_scale)
-            self._factor = (ShiftedFactor(A, self.perm, sigma), sigma, m_scale)
+            self._factor = (ShiftedFactor(A, self.perm, sigma), sigma, m_scale,
+                            None if point is None else np.array(point, float))
             self._renew = False
             self.stats["factorizations"] += 1
         return self._factor
 
-    def _warm(self, K, M, k, basis):
+    def _warm(self, K, M, k, basis, point):
         """(lam, vec, None) from the start block (N, p), or (None, None, reason); the converged block in
         self._block."""
-        lu, sigma, m_scale = self._preconditioner(K, M)
+        lu, sigma, m_scale, _ = self._preconditioner(K, M, point)
         Kh, Mh = K * (1.0 / (abs(sigma) * m_scale)), M * (1.0 / m_scale)  # as the factor: order one
         p = basis.shape[1]
         X, KX, MX, lam_h, _ = _rayleigh_ritz(basis, Kh @ basis, Mh @ basis, p)
         P = KP = MP = None
         conv = np.zeros(p, bool)
-        eps2 = np.full(p, np.inf)  # squared relative residuals (A^-1 norm); kept for accepted pairs
+        eps2 = np.full(p, np.inf)  # squared relative residuals (A^-1 norm), per column
+        W = np.zeros_like(X)
         for it in range(1, MAX_ITER + 1):
             R = KX - MX * lam_h
             mu = lam_h + 1.0  # eigenvalues of the shifted pencil (A, M), > 0
-            a = np.flatnonzero(~conv)
-            W = lu.solve(R[:, a])
-            eps2[a] = np.maximum(np.einsum("ij,ij->j", R[:, a], W), 0.0) / mu[a]
-            conv = _error_bounds(mu, eps2) <= RTOL
             cut = _cut(lam_h, k)
+            todo, checked = ~conv, np.zeros(p, bool)  # soft locking: accepted columns not solved again ...
+            while todo.any():
+                a = np.flatnonzero(todo)
+                W[:, a] = lu.solve(R[:, a])
+                eps2[a] = np.maximum(np.einsum("ij,ij->j", R[:, a], W[:, a]), 0.0) / mu[a]
+                checked |= todo
+                conv = _accepted(mu, eps2, cut, lam_h)
+                # ... until all are accepted: then the stale ones once (Rayleigh-Ritz mixes and re-sorts
+                # every column, so an accepted column may since hold another vector)
+                todo = np.zeros(p, bool)
+                if cut is not None and np.all(conv[:cut]):
+                    todo[:cut] = ~checked[:cut]
             if cut is not None and np.all(conv[:cut]):
                 break
-            # expand by the preconditioned residuals of the pairs not yet accepted (soft locking)
-            keep = ~conv[a]
-            blocks = [(X, KX, MX), (W[:, keep], Kh @ W[:, keep], Mh @ W[:, keep])]
+            # expand by the preconditioned residuals of the pairs not accepted (all solved for just now)
+            a = np.flatnonzero(~conv)
+            blocks = [(X, KX, MX), (W[:, a], Kh @ W[:, a], Mh @ W[:, a])]
             if P is not None:
                 blocks.append((P, KP, MP))
             B, KB, MB = (np.hstack(parts) for parts in zip(*blocks))
@@ -258,23 +305,26 @@ class Reanalysis:
         self.iterations = it
         first = lam_h[min(self.n_rigid, p - 1)]
         if first < 2.0:
-            return None, None, "shift not below the spectrum: first flexible eigenvalue within 2 |sigma|"
-        # a second point, nearer the wanted ones, when the count disagrees at the first
-        # c just above the last wanted one: the Ritz value above the gap may be a poor upper bound (a
-        # guard vector far from converged), and a c far up would count eigenvalues the block never held
-        for f in STURM_POINTS:
-            c = lam_h[cut - 1] + f * min(lam_h[cut] - lam_h[cut - 1], STURM_SPAN * lam_h[cut - 1])
-            count = ShiftedFactor(Kh - c * Mh, self.perm, sigma).negative_pivots()
+            return None, None, "first flexible eigenvalue below 2 |sigma| (the preconditioner's shift)"
+        perm = self.perm if self.perm is not None else np.arange(K.shape[0])
+        for f in STURM_POINTS:  # a second point, nearer the wanted ones, when the count disagrees
+            c = _sturm_point(lam_h, cut, f)
+            count = ShiftedFactor(Kh - c * Mh, perm, c * abs(sigma)).negative_pivots()
             self.stats["sturm counts"] += 1
             if count == cut:
                 break
         if count is None:
             return None, None, "inertia not available: the factorization of K - c M pivoted"
-        if count != cut:
+        if count < cut:
+            return None, None, f"inertia unreliable: {count} negative pivots, fewer than the {cut} accepted Ritz values"
+        if count > cut:
             return None, None, f"missed mode: {count} eigenvalues below the cut, {cut} Ritz values"
+        # proved: the next eigenvalue lies above c, which bounds the gap of the top accepted ones
+        if not np.all(_error_bounds(mu[:cut], eps2[:cut], above=c + 1.0) <= RTOL):
+            return None, None, "gap not proved: error bounds above RTOL with the Sturm cut as the next eigenvalue"
+        lam = abs(sigma) * lam_h[:k]
+        check_separation(lam, self.n_rigid, problem_scales(K, M)[1])
         self._block, self._first = X, abs(sigma) * first
         self._renew = it > RENEW_ITER
-        lam = abs(sigma) * lam_h[:k]
         vec = X[:, :k] / np.sqrt(np.einsum("ij,ij->j", X[:, :k], M @ X[:, :k]))
-        check_separation(lam, self.n_rigid, problem_scales(K, M)[1])
         return lam, vec, None
