@@ -54,8 +54,8 @@ KEEP = 16  # solved designs kept as starts (each block ~p N doubles: 4 MB on the
 MAX_ITER = 6  # block iterations before giving up on the warm start (then slower than a cold solve)
 RENEW_ITER = 5  # a warm solve that took more iterations renews the stored factorization (next solve)
 # ... as does a design more than RENEW_FAR from the factor's: A0^-1 stands for A^-1 in the bounds, and
-# within a few % of the parameters the two norms differ by well under the 3.6x margin between the
-# accepted bound (2.75e-7 on frequencies) and the 1e-6 asked
+# within a few % of the parameters the two norms differ by well under the 1.8x margin between the
+# accepted bound (5.5e-7 on frequencies) and the 1e-6 asked (a 5 % thicker base: K ~15 % stiffer)
 RENEW_FAR = 0.05
 DROP = 1e-10  # basis directions whose A-norm^2 (Gram eigenvalue) is below DROP of the largest: dropped
 
