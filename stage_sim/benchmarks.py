@@ -218,7 +218,6 @@ def bench_fe_reanalysis(design_path, repeat=5, n_modes=10, steps=(0.002, 0.02)):
     from .design.geometry_opt import Problem
     from .fem.modal import solve_modes
     from .fem.reanalysis import Reanalysis
-    from .geometry import build_shell_mesh
 
     design = load_design(design_path)
     problem = Problem(design, 0, 1.0, 1.0, n_modes=n_modes, reanalysis=False)
@@ -228,8 +227,7 @@ def bench_fe_reanalysis(design_path, repeat=5, n_modes=10, steps=(0.002, 0.02)):
         theta, ra = design.geometry.vector(), Reanalysis(problem.order)
         warm, cold, dev, iters = [], [], 0.0, []
         for i in range(repeat + 1):
-            mesh = build_shell_mesh(problem.design_at(theta))
-            (K, M), _ = problem._matrices(theta, mesh)
+            K, M, _, mesh = problem.system(theta)
             t0 = time.perf_counter()
             lam, _ = ra.solve(K, M, n_modes, mesh.nodes)
             t1 = time.perf_counter()

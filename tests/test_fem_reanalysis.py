@@ -29,8 +29,7 @@ def problem(coarse):
 
 def system(problem, theta):
     """K, M and the node positions (the rib heights move nodes) of the design at theta."""
-    mesh = build_shell_mesh(problem.design_at(theta))
-    (K, M), _ = problem._matrices(theta, mesh)
+    K, M, _, mesh = problem.system(theta)
     return K, M, mesh.nodes
 
 

@@ -62,6 +62,7 @@ class Problem:
     reanalysis: bool = True  # warm-started FE solves (fem.reanalysis); False: a cold solve each time
     cache: dict = field(default_factory=dict)
     fe_solves: int = 0
+    cold_solves: int = 0  # solves without reanalysis (the reference solve included)
     gradient_solves: int = 0
     history: list = field(default_factory=list)
     reference: np.ndarray = None  # (n_base, n_controlled) base-w shapes of the controlled modes
@@ -88,11 +89,17 @@ class Problem:
         Ke, Me = element_matrices(mesh.nodes[mesh.quads], sec)
         return self.assembler(Ke, Me), float(np.sum(sec.I0 * _areas(mesh)))
 
-    def _solve(self, theta, reference=True):
+    def system(self, theta):
+        """(K, M, mass kg, mesh) of the design at theta (the rib heights move the mesh nodes)."""
         mesh = build_shell_mesh(self.design_at(theta))
         (K, M), mass = self._matrices(theta, mesh)
+        return K, M, mass, mesh
+
+    def _solve(self, theta, reference=True):
+        K, M, mass, mesh = self.system(theta)
         if self.solver is None:
             lam, vec = solve_modes(K, M, self.n_modes, self.order)
+            self.cold_solves += 1
         else:
             lam, vec = self.solver.solve(K, M, self.n_modes, mesh.nodes, theta)
         lam, vec = lam[6:], vec[:, 6:]
@@ -174,7 +181,8 @@ class GeometryResult:
     wall_time: float
     message: str
     history: list
-    fe_paths: dict = None  # FE solves by path: {"warm": n, "cold": n, reasons of the cold ones: n}
+    fe_paths: dict = None  # FE solves by path: {"warm": n, "cold": n, reasons of the cold ones: n}, and the
+    # reanalysis' "factorizations" and "sturm counts" (fem.reanalysis.Reanalysis.stats)
 
 
 START_RADIUS = 0.05  # half-width of the first search box around the start, fraction of each range
@@ -332,4 +340,4 @@ def optimize_geometry(design, n_controlled, omega_low, omega_high, algorithm="LN
                    f"(frequencies {np.round(ev.omegas[:4] / 2 / np.pi, 1)} Hz)")
     return GeometryResult(theta, ev.mass, ev.omegas, g, feasible, bool(result.is_success()), algorithm,
                           problem.fe_solves, problem.gradient_solves, wall, message, problem.history,
-                          dict(problem.solver.stats) if problem.solver else {"cold": problem.fe_solves + bool(n_controlled)})
+                          dict(problem.solver.stats) if problem.solver else {"cold": problem.cold_solves})

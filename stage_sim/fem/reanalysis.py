@@ -37,8 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .modal import (EigenSolverError, ShiftedFactor, check_matrices, check_separation, default_shift, dof_order, problem_scales,
-                    rigid_body_modes, solve_modes)
+from .modal import (EigenSolverError, ShiftedFactor, check_matrices, check_separation, default_shift, dof_order,
+                    problem_scales, rigid_body_modes, solve_modes)
 
 GUARD = 6  # Ritz vectors carried above the wanted ones: they speed up the top wanted ones and give the gap
 RTOL = 1e-6  # accepted relative error bound on each eigenvalue of the shifted pencil, mu = lambda - sigma:
@@ -48,7 +48,7 @@ GAP = 1e-3  # relative gap between consecutive Ritz values at which the Sturm cu
 SHIFT_WARM = 0.1  # preconditioner shift sigma = -SHIFT_WARM x the first flexible eigenvalue
 STURM_POINTS = (0.5, 0.2)  # where in the gap above the wanted Ritz values the Sturm count is taken
 STURM_SPAN = 0.1  # ... a gap counted at most this wide (relative to the last wanted eigenvalue)
-FAR = 0.02  # a start whose parameters differ by more (relative) is not tried: 4-6 iterations there, as slow as a cold solve
+FAR = 0.02  # a start whose parameters differ by more (relative) is not tried (4-6 iterations: a cold solve's time)
 NEAREST = 2  # stored designs (within FAR) whose blocks together start a solve
 KEEP = 16  # solved designs kept as starts (each block ~p N doubles: 4 MB on the default mesh)
 MAX_ITER = 6  # block iterations before giving up on the warm start (then slower than a cold solve)
@@ -215,7 +215,7 @@ class Reanalysis:
         rng = np.random.default_rng(54321)  # guard vectors: any start; they improve over the sequence
         if self._pattern is None or not self._same_pattern(K, M):
             self._starts.clear()
-            self._pattern = self._signature(K, M)
+            self._pattern = tuple(a.copy() for a in self._signature(K, M))
         self._keep(point, np.hstack([vec, rng.standard_normal((K.shape[0], self.guard))]), nodes)
         self._first = lam[self.n_rigid]
         self._renew = True
@@ -237,7 +237,7 @@ class Reanalysis:
 
     @staticmethod
     def _signature(K, M):
-        return tuple(np.array(a, copy=True) for a in (K.indptr, K.indices, M.indptr, M.indices))
+        return (K.indptr, K.indices, M.indptr, M.indices)
 
     def _same_pattern(self, K, M):
         return all(a.shape == b.shape and np.array_equal(a, b) for a, b in zip(self._pattern, self._signature(K, M)))
