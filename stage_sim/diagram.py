@@ -174,12 +174,7 @@ def build_closed_loop(design, hardware, scenario: Scenario, blocks):
         tracks = {"noise": w, "reference": reference, "feedforward": ff, "disturbance": dist}
         info["tracks"] = np.hstack([v for v in tracks.values() if v is not None])
         if linear:
-            loop = blocks_lib.closed_loop(blocks, sensors.noise_rms, b, disturbance=dist is not None)
-            sp = blocks_lib.setpoints(profile.times, w, reference, ff, b, nest=False)
-            b.Connect(sp.GetOutputPort("all"), loop.GetInputPort("setpoints"))
-            if dist is not None:
-                b.Connect(blocks_lib.track_source(profile.times, dist, b, "disturbance").get_output_port(0),
-                          loop.GetInputPort("disturbance"))
+            loop = blocks_lib.closed_loop(blocks, sensors.noise_rms, profile.times, tracks, b)
             state, info["plant"] = loop.GetOutputPort("state"), loop.GetSubsystemByName("state")
             info["log_map"] = {"loop": loop.log_map + (1, 1)}
             info["initial_state"] = lambda x_p, x_a, x_c: [np.concatenate([x_p, x_a, x_c])]

@@ -3,10 +3,12 @@
     log = run(design, hardware, Scenario("hold", 0.05), blocks)
     log["forces"]["array_1.force_z"], log["measurements"]["z1"], log["currents"]["array_2.phase_B.current"]
 
-A diverging run stops early and names the channel: every `CHECK_PERIOD` (50 controller periods) the
-plant state is checked for blow-up (the modal coordinates' norm beyond 1 m, or not finite) and each
-channel in its own units against DIVERGENCE_LIMITS; nothing is written for such a run. (No per-step
-monitor: it would be a second Python callback per period.)
+A diverging run stops early and names the channel: every `CHECK_PERIOD` (50 controller periods; every
+LTI_CHECK_PERIOD for a stable all-linear loop, which cannot blow up in between) the plant state is
+checked for blow-up (the modal coordinates' norm beyond 1 m, or not finite) and each channel in its own
+units against DIVERGENCE_LIMITS, and after the run every logged row is checked against the same limits
+(naming the first sample beyond them); nothing is written for such a run. (No per-step monitor: it
+would be a second Python callback per period.)
 """
 from __future__ import annotations
 
@@ -24,7 +26,8 @@ from .errors import ModelError, SimulationError
 # flexible deflection at any sensor (m)
 DIVERGENCE_LIMITS = {"translation": 5e-3, "rotation": 5e-3, "deflection": 1e-3}
 BLOW_UP = 1.0  # modal coordinates of this norm (or not finite) end the run at once
-CHECK_PERIOD = 5e-3  # s between the per-channel checks
+CHECK_PERIOD = 5e-3  # s between the per-channel checks during a run (every logged row is checked after it)
+LTI_CHECK_PERIOD = 0.1  # s between them for a stable linear loop, which cannot blow up in between
 HASH_SHOWN = 10  # hex digits of a sha256 shown in messages
 
 
@@ -185,19 +188,31 @@ def _initialize(context, info, scenario):
 
 
 def _divergence(eta, reference, blocks):
-    """(channel, value, limit, unit) of the first channel beyond its DIVERGENCE_LIMITS, or None."""
+    """The first row beyond DIVERGENCE_LIMITS among modal-coordinate rows eta (T, n_eta) against the rigid
+    references (T, 6): (row, channel, value, limit, unit), the channel the first of the translations,
+    rotations, then the largest flexible deflection at a sensor; None if every row is inside (a
+    non-finite value is outside)."""
     cp = blocks.plant.plant
     lim = DIVERGENCE_LIMITS
-    for k in range(6):
-        unit, key = ("m", "translation") if k < 3 else ("rad", "rotation")
-        err = abs(eta[k] - reference[k])
-        if not np.isfinite(err) or err > lim[key]:
-            return cp.coordinates[k], err, lim[key], unit
-    deflection = np.abs(cp.S_eta[:, 6:] @ eta[6:])
-    j = int(np.argmax(deflection))
-    if not np.isfinite(deflection[j]) or deflection[j] > lim["deflection"]:
-        return f"flexible deflection at sensor {cp.sensor_names[j]}", deflection[j], lim["deflection"], "m"
-    return None
+    limits = np.repeat([lim["translation"], lim["rotation"]], 3)
+    err = np.abs(eta[:, :6] - reference)
+    deflection = np.abs(eta[:, 6:] @ cp.S_eta[:, 6:].T)
+    rigid_out, flexible_out = ~(err <= limits), ~(deflection <= lim["deflection"])
+    rows = np.flatnonzero(rigid_out.any(axis=1) | flexible_out.any(axis=1))
+    if not len(rows):
+        return None
+    i = int(rows[0])
+    if rigid_out[i].any():
+        k = int(np.argmax(rigid_out[i]))
+        return i, cp.coordinates[k], err[i, k], limits[k], "m" if k < 3 else "rad"
+    j = int(np.argmax(np.nan_to_num(deflection[i], nan=np.inf)))
+    return i, f"flexible deflection at sensor {cp.sensor_names[j]}", deflection[i, j], lim["deflection"], "m"
+
+
+def _unstable(scenario, design, t, bad):
+    _, name, value, limit, unit = bad
+    return SimulationError(f"{scenario.name} on {design.name}: unstable at t = {t:.4f} s: '{name}' is {value:.3g} "
+                           f"{unit} from its setpoint (limit {limit:g} {unit}); no results written")
 
 
 def envelope(design, hardware, t, motion):
@@ -251,6 +266,12 @@ def check_setpoint(design, hardware, profile, name):
     return travel
 
 
+def _stable_lti(info, blocks):
+    """Whether the loop is linear time-invariant (the all-linear option) with all closed-loop
+    eigenvalues inside the unit circle."""
+    return info["linear"] and np.abs(np.linalg.eigvals(blocks.closed_loop_matrix())).max() < 1.0
+
+
 def run(design, hardware, scenario: Scenario, blocks, progress=None) -> SimulationLog:
     """Simulate the tuned `blocks` (control.loops.LoopBlocks); returns a SimulationLog (signals sampled
     every controller period)."""
@@ -261,6 +282,7 @@ def run(design, hardware, scenario: Scenario, blocks, progress=None) -> Simulati
     _initialize(context, info, scenario)
     plant_state = info["plant"].GetMyContextFromRoot(context).get_discrete_state(0)  # starts with x_p
     ne = blocks.plant.plant.n_eta
+    period = LTI_CHECK_PERIOD if _stable_lti(info, blocks) else CHECK_PERIOD
     sim.Initialize()
     profile = info["profile"]
     t_first = time.perf_counter()
@@ -271,21 +293,16 @@ def run(design, hardware, scenario: Scenario, blocks, progress=None) -> Simulati
     step = info.get("periods_per_update", 1)  # the fast path's state moves this many periods at a time
     end = -(-int(round(scenario.duration / blocks.dt)) // step) * step * blocks.dt
     while t < end - 1e-12:  # no per-step monitor: it would be a second Python callback
-        t = min(t + CHECK_PERIOD, end)
+        t = min(t + period, end)
         sim.AdvanceTo(t)
         k = min(int(round(t / blocks.dt)) // step * step, len(profile.position) - 1)
-        ref = np.zeros(6)
-        ref[:min(6, blocks.n_c)] = profile.position[k, :6]
         eta = plant_state.value()[:ne]
-        bad = _divergence(eta, ref, blocks)
+        bad = _divergence(eta[None], profile.position[k:k + 1, :6], blocks)
         norm = float(np.linalg.norm(eta))
         if bad is None and not norm < BLOW_UP:  # also for NaN
-            bad = ("modal coordinates (norm)", norm, BLOW_UP, "(m, rad or modal)")
+            bad = (0, "modal coordinates (norm)", norm, BLOW_UP, "(m, rad or modal)")
         if bad is not None:
-            name, value, limit, unit = bad
-            raise SimulationError(
-                f"{scenario.name} on {design.name}: unstable at t = {t:.4f} s: '{name}' is {value:.3g} {unit} "
-                f"from its setpoint (limit {limit:g} {unit}); no results written")
+            raise _unstable(scenario, design, t, bad)
         if progress:
             progress(t, scenario.duration)
     wall = time.perf_counter() - t0
@@ -295,6 +312,10 @@ def run(design, hardware, scenario: Scenario, blocks, progress=None) -> Simulati
             raise SimulationError(f"{scenario.name} on {design.name}: non-finite values in '{name}'")
     raw, times = _unpack(raw, info, scenario.duration)
     groups = _groups(raw, info)
+    k = np.minimum(np.rint(times / blocks.dt).astype(int), len(profile.position) - 1)
+    bad = _divergence(groups["modal_coordinates"].data[:, :ne], profile.position[k, :6], blocks)
+    if bad is not None:  # between the checks during the run
+        raise _unstable(scenario, design, times[bad[0]], bad)
     collisions, travel = envelope(design, hardware, times, groups["array_motion"].data)
     if collisions:
         c = collisions[0]

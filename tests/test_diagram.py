@@ -84,9 +84,12 @@ def test_structured_diagram_equals_fused_fast_path(proposed_design, hardware, pr
         assert np.abs(other.data - sig.data).max() < 1e-9 * scale, group
 
 
-def test_fast_path_equals_structured_diagram_moving_noisy_decimated(proposed_design, hardware, proposed_blocks):
-    """The nonlinear fast path (whole loop in one block, several periods per update, logged rows unpacked
-    afterwards) on a run that exercises what a hold does not: a 20 um x move (reference and feedforward
+@pytest.mark.parametrize("actuators", ["nonlinear", "linear"])
+def test_fast_path_equals_structured_diagram_moving_noisy_decimated(proposed_design, hardware, proposed_blocks,
+                                                                     actuators):
+    """The fast path (nonlinear: the whole loop in one block, several periods per update, logged rows
+    unpacked afterwards; linear: one sparse update driven by the held error/feedforward/disturbance
+    track) on a run that exercises what a hold does not: a 20 um x move (reference and feedforward
     change every period), sensor noise on, an external force from 5 ms and logging every 3rd period over
     a duration that is not a whole number of the fast path's updates. Every logged signal equals the
     structured Diagram's to 1e-9 of its peak at the same sample times (quantization off: it would turn
@@ -104,7 +107,8 @@ def test_fast_path_equals_structured_diagram_moving_noisy_decimated(proposed_des
         return f
 
     logs = {st: run(proposed_design, hardware, Scenario("move", 0.0237, profile=profile, quantization=False,
-                                                      disturbance=push, log_every=3, structure=st), proposed_blocks)
+                                                      disturbance=push, log_every=3, structure=st,
+                                                      actuators=actuators), proposed_blocks)
             for st in ("blocks", "fused")}
     np.testing.assert_allclose(logs["fused"].t, logs["blocks"].t, rtol=0, atol=1e-12)
     assert len(logs["fused"].t) == int(round(0.0237 / dt)) // 3 + 1
@@ -114,6 +118,20 @@ def test_fast_path_equals_structured_diagram_moving_noisy_decimated(proposed_des
         assert other.names == sig.names
         scale = np.abs(sig.data).max() + 1e-30
         assert np.abs(other.data - sig.data).max() < 1e-9 * scale, group
+
+
+def test_excursion_between_checks_is_found_in_the_log(proposed_design, hardware, proposed_blocks):
+    """A stable all-linear loop is checked during the run only every LTI_CHECK_PERIOD: a 6 mm start offset
+    in z (limit 5 mm) that the loop pulls back within milliseconds is named from the logged rows after
+    the run, at the first sample (t = 0)."""
+    from stage_sim.diagram import Scenario
+    from stage_sim.errors import SimulationError
+    from stage_sim.simulate import LTI_CHECK_PERIOD, run
+
+    sc = Scenario("kick", 0.03, actuators="linear", structure="fused", initial_offset=(0, 0, 6e-3))
+    assert sc.duration < LTI_CHECK_PERIOD  # the only check during the run is at the end
+    with pytest.raises(SimulationError, match=r"unstable at t = 0\.0000 s: 'z' is 0\.006 m from its setpoint"):
+        run(proposed_design, hardware, sc, proposed_blocks)
 
 
 def test_structured_diagram_has_the_named_blocks_of_fig3(proposed_design, hardware, proposed_blocks):

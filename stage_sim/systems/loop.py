@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import (Adder, AffineSystem, Demultiplexer, LinearSystem, MatrixGain,
-                                        Multiplexer, TrajectorySource, ZeroOrderHold)
+                                        Multiplexer, SparseMatrixGain, TrajectorySource, ZeroOrderHold)
 from pydrake.trajectories import PiecewisePolynomial
 
 from ..sensors import SensorModel
@@ -86,13 +86,13 @@ def track_source(times, values, parent, name):
     return src
 
 
-def modal_plant(blocks, parent, nest=True) -> Group:
+def modal_plant(blocks, parent) -> Group:
     """Group "modal_plant": the sampled plant (AffineSystem "modal_dynamics", plant.ModalPlant), input
     `wrench` (6A, instruments.wrench_names); outputs `sensor_readings` (S, filtered, m), `array_motion` (6A), `modal_coordinates`
     (2 n_eta) and `outputs` (all three stacked, for one logger)."""
     p = blocks.plant
     C = plant_outputs(blocks)
-    g = Group(parent, "modal_plant", nest)
+    g = Group(parent, "modal_plant", True)
     B = p.Bd_wrench
     sys = g.add(AffineSystem(p.Ad, B, p.gd, C, np.zeros((C.shape[0], B.shape[1])), np.zeros(C.shape[0]), p.dt),
                 "modal_dynamics")
@@ -103,18 +103,15 @@ def modal_plant(blocks, parent, nest=True) -> Group:
     return g.finish()
 
 
-def setpoints(times, noise, reference, feedforward, parent, nest=True) -> Group:
+def setpoints(times, noise, reference, feedforward, parent) -> Group:
     """Diagram "setpoints": one C++ TrajectorySource (first-order hold) of the pre-drawn unit sensor noise
     (T, S), the controller reference (T, n_c) and the feedforward efforts (T, n_c); outputs `noise`,
-    `reference`, `feedforward`, and `all` (the three stacked)."""
-    g = Group(parent, "setpoints", nest)
-    src = track_source(times, np.hstack([noise, reference, feedforward]), g.builder,
-                       "trajectory" if nest else "setpoints.trajectory")
+    `reference` and `feedforward`."""
+    g = Group(parent, "setpoints", True)
+    src = track_source(times, np.hstack([noise, reference, feedforward]), g.builder, "trajectory")
     g.systems["trajectory"] = src
-    if nest:  # the structured Diagram uses the parts; the fast path only the stacked vector
-        _split(g, src.get_output_port(0), [noise.shape[1], reference.shape[1], feedforward.shape[1]],
-               ["noise", "reference", "feedforward"])
-    g.outputs["all"] = src.get_output_port(0)
+    _split(g, src.get_output_port(0), [noise.shape[1], reference.shape[1], feedforward.shape[1]],
+           ["noise", "reference", "feedforward"])
     return g.finish()
 
 
@@ -157,33 +154,58 @@ def linear_sensors(model: SensorModel, parent) -> Group:
     return g.finish()
 
 
-def closed_loop(blocks, noise_rms, parent, disturbance=False) -> Group:
+def held_track_source(times, values, parent, name):
+    """A C++ TrajectorySource named `name` holding each of the (T, n) samples over half a period either
+    side of its time (s): exactly the sample at the sample times, whatever their round-off (an order-1
+    BsplineTrajectory, whose evaluation costs about a tenth of a PiecewisePolynomial's per element)."""
+    from pydrake.math import BsplineBasis
+    from pydrake.trajectories import BsplineTrajectory
+
+    half = 0.5 * (times[1] - times[0]) if len(times) > 1 else 0.5
+    knots = np.append(times - half, times[-1] + half)
+    src = parent.AddSystem(TrajectorySource(BsplineTrajectory(BsplineBasis(1, list(knots)),
+                                                              [v.reshape(-1, 1) for v in values])))
+    src.set_name(name)
+    return src
+
+
+def closed_loop(blocks, noise_rms, times, tracks, parent) -> Group:
     """Group "loop" (fast path of the all-linear option, added flat): plant, actuators, T_y, the SISO bank
     and T_u as one discrete affine map x' = A x + B v + f0 (control.loops.LoopBlocks.closed_loop_system),
     state x = [plant, actuators, controllers] held by a C++ ZeroOrderHold "state", the map a stateless
-    C++ AffineSystem "update" on [x, v] (Multiplexer "inputs"). Inputs `setpoints` ([unit noise S,
-    reference n_c, feedforward n_c]) and, with `disturbance`, `disturbance` (6A wrench); output `state`.
+    C++ SparseMatrixGain "update" on [x, s] (Multiplexer "inputs"; A is ~17 % nonzero).
+
+    The inputs v = [unit noise w, reference r, feedforward u_ff, disturbance wrench d] enter only through
+    the controller error's input part r - T_y diag(noise_rms) w (closed_loop_system's Ev), u_ff and d, so
+    B v + f0 = [B_r, B_ff, B_d, f0] s with the drive s = [r - T_y diag(noise_rms) w, u_ff, d, 1]: `tracks`
+    maps "noise", "reference", "feedforward" and optionally "disturbance" to (T, .) samples at `times`
+    (s), and s is a held_track_source "loop.drive" inside the group. Output `state`.
     The named outputs y = C x + D v of closed_loop_system are not computed per step: `log_map` gives
-    (C, D) for the logged state (the per-step output product would cost as much as the update)."""
+    (C, D) for the logged state and v (the per-step output product would cost as much as the update)."""
+    import scipy.sparse as sps
+
     A, B, C, D, f0 = blocks.closed_loop_system(noise_rms)
-    n_in = blocks.n_s + 2 * blocks.n_c
-    if not disturbance:
-        B, D = B[:, :n_in], D[:, :n_in]
-    n = A.shape[0]
+    ns, nc = blocks.n_s, blocks.n_c
+    error = tracks["reference"] - tracks["noise"] @ (blocks.T_y @ np.diag(noise_rms)).T
+    drive = [error, tracks["feedforward"]]
+    columns = [B[:, ns:ns + nc], B[:, ns + nc:ns + 2 * nc]]
+    if tracks.get("disturbance") is not None:
+        drive.append(tracks["disturbance"])
+        columns.append(B[:, ns + 2 * nc:])
+    drive.append(np.ones((len(times), 1)))
+    columns.append(f0[:, None])
+    n, drive = A.shape[0], np.hstack(drive)
     g = Group(parent, "loop", False)
     hold = g.add(ZeroOrderHold(blocks.dt, n), "state")
-    parts = [n, n_in] + ([B.shape[1] - n_in] if disturbance else [])
-    mux = g.add(Multiplexer(parts), "inputs")
-    update = g.add(AffineSystem(np.zeros((0, 0)), np.zeros((0, sum(parts))), np.zeros(0), np.zeros((n, 0)),
-                                np.hstack([A, B]), f0, 0.0), "update")
+    mux = g.add(Multiplexer([n, drive.shape[1]]), "inputs")
+    update = g.add(SparseMatrixGain(sps.csc_matrix(np.hstack([A] + columns))), "update")
+    source = held_track_source(times, drive, g.builder, "loop.drive")
     g.builder.Connect(hold.get_output_port(0), mux.get_input_port(0))
+    g.builder.Connect(source.get_output_port(0), mux.get_input_port(1))
     g.builder.Connect(mux.get_output_port(0), update.get_input_port(0))
     g.builder.Connect(update.get_output_port(0), hold.get_input_port(0))
-    g.inputs["setpoints"] = mux.get_input_port(1)
-    if disturbance:
-        g.inputs["disturbance"] = mux.get_input_port(2)
     g.outputs["state"] = hold.get_output_port(0)
-    g.log_map = (C, D)
+    g.log_map = (C, D if tracks.get("disturbance") is not None else D[:, :ns + 2 * nc])
     return g.finish()
 
 
@@ -216,13 +238,13 @@ def matrix_gain(matrix, name):
     return sys
 
 
-def linear_actuators(blocks, parent, nest=True) -> Group:
+def linear_actuators(blocks, parent) -> Group:
     """Group "actuators" of the all-linear option: every force channel's pipeline (computation delay +
     current loop) followed by the linearized actuator gain G (wrench per channel force) as one
     LinearSystem "actuator_pipeline"; input `force_command` (F), output `wrench` (6A)."""
     A, B, C, D = blocks.actuator_bank()
     G = blocks.plant.plant.actuator_gain
-    g = Group(parent, "actuators", nest)
+    g = Group(parent, "actuators", True)
     sys = g.add(LinearSystem(A, B, G @ C, G @ D, blocks.dt), "actuator_pipeline")
     g.inputs["force_command"], g.outputs["wrench"] = sys.get_input_port(0), sys.get_output_port(0)
     return g.finish()
