@@ -85,6 +85,14 @@ def _reference_loop_rtf(n_states, n_io, duration, repeat):
     return statistics.median(run() for _ in range(repeat))
 
 
+def _leaf_systems(diagram):
+    """Number of leaf systems in a Diagram, nested Diagrams counted through (Drake's per-step cost grows
+    with it)."""
+    from pydrake.systems.framework import Diagram
+
+    return sum(_leaf_systems(s) if isinstance(s, Diagram) else 1 for s in diagram.GetSystems())
+
+
 def _scenario_rtf(design, hardware, scenario, blocks, repeat):
     from .simulate import run
 
@@ -118,8 +126,8 @@ def bench_closed_loop(design_path, repeat=5, duration=0.5):
              "nonlinear_log_every_10": Scenario("hold", duration, structure="fused", log_every=10),
              "structured_nonlinear": Scenario("hold", duration),
              "structured_linear": Scenario("hold", duration, actuators="linear")}
-    for sc in cases.values():
-        run(design, hardware, sc, blocks)  # warm-up: numba kernels compiled/loaded
+    leaves = {name: _leaf_systems(run(design, hardware, sc, blocks).info["diagram"])  # warm-up: numba kernels
+              for name, sc in cases.items()}
     rounds = []
     for _ in range(repeat):
         r = {name: run(design, hardware, sc, blocks).real_time_factor for name, sc in cases.items()}
@@ -131,7 +139,7 @@ def bench_closed_loop(design_path, repeat=5, duration=0.5):
 
     out = {"case": "closed_loop", "design": str(design_path), "duration_s": duration, "sample_rate_hz": 1 / blocks.dt,
            "flexible_modes": blocks.plant.plant.n_eta - 6, "closed_loop_states": n_states,
-           "fast_batch_periods": FAST_BATCH}
+           "fast_batch_periods": FAST_BATCH, "leaf_systems": leaves}
     for name in list(cases) + ["reference_cpp"]:
         out[f"rtf_{name}_median"] = med(lambda r: r[name])
     for name in ("nonlinear", "linear", "nonlinear_log_every_10"):
@@ -208,6 +216,40 @@ def bench_codesign(design_path, repeat=1):
             "both_designs_ratio_reanalysis_to_cold": total[""] / total[".cold_solves"], "goal_ratio": 0.5}
 
 
+def bench_codesign_pipeline(design_path, repeat=1):
+    """`stage-sim codesign --dry-run` as a whole (geometry of both designs in parallel on a local Dask
+    cluster of two workers, sensor placement, tuning, Table 2) from the committed designs of the given
+    design's layout family, in the same run: the defaults against the former behaviour (the whole range
+    at once, a cold FE solve per evaluation, xtol 1e-4). Each run starts from an empty cache of its own
+    (FE modes and force map computed as on a first run)."""
+    import tempfile
+
+    from .cluster import dask_client
+    from .config import load_design
+    from .design.codesign import run_codesign
+    from .paths import cache_dir, model_path, set_cache_dir
+    from .report import FAMILIES
+
+    design = load_design(design_path)
+    files = [model_path(f) for f in FAMILIES[design.layout.family][:2]]
+    variants = {"default": None, "former": {"start_radius": 1.0, "reanalysis": False, "xtol": 1e-4}}
+    out = {"case": "codesign_pipeline", "baseline": str(files[0]), "proposed": str(files[1])}
+    before = cache_dir()
+    try:
+        for name, search in variants.items():
+            with tempfile.TemporaryDirectory() as tmp, dask_client(workers=2, say=lambda m: None) as client:
+                set_cache_dir(tmp)
+                rows, _ = run_codesign(files[0], files[1], model_path("hardware.toml"), tmp, write_models=False, progress=lambda m: None,
+                                       client=client, search=search)
+            out[name] = {"wall_time_s": rows["wall_time_s"]} | {
+                d: {"fe_solves": rows[d]["optimizer"]["fe_solves"], "geometry_s": rows[d]["optimizer"]["wall_time_s"],
+                    "mass_kg": rows[d]["mass_kg"]} for d in ("baseline", "proposed")}
+    finally:
+        set_cache_dir(before)
+    return {**out, "wall_time_ratio_to_former": out["default"]["wall_time_s"] / out["former"]["wall_time_s"],
+            "goal_ratio": 0.5}
+
+
 def bench_fe_reanalysis(design_path, repeat=5, n_modes=10, steps=(0.002, 0.02)):
     """Warm-started FE reanalysis (fem.reanalysis) against the cold ARPACK solve, in the same run: along a
     sequence of 1 + `repeat` designs, each a random relative step of up to `step` in every geometry
@@ -273,4 +315,4 @@ def bench_fe_calculix(design_path, repeat=3, n_modes=20):
 
 
 CASES = {"fe": bench_fe, "fe_reanalysis": bench_fe_reanalysis, "fe_calculix": bench_fe_calculix, "closed_loop": bench_closed_loop, "scan": bench_scan, "playback": bench_playback,
-         "codesign": bench_codesign}
+         "codesign": bench_codesign, "codesign_pipeline": bench_codesign_pipeline}

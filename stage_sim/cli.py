@@ -179,18 +179,27 @@ def _listed(value):
     return value if isinstance(value, list) else [value]
 
 
+def _search_options(args):
+    """optimize_geometry options of `codesign --start-radius / --cold-solves` (only those given)."""
+    return ({"reanalysis": False} if args.cold_solves else {}) | (
+        {} if args.start_radius is None else {"start_radius": args.start_radius})
+
+
 def cmd_codesign(args):
     from .design.codesign import run_codesign
 
     _precheck_designs(args, ("table2.md",))
     if args.max_eval < 1:
         raise ModelError("<command line>", "--max-eval", args.max_eval, "at least 1")
+    if args.start_radius is not None and not 0 < args.start_radius <= 1:
+        raise ModelError("<command line>", "--start-radius", args.start_radius,
+                         "a fraction of each parameter's range, above 0 and at most 1")
     from .cluster import dask_client
 
     with dask_client(args.scheduler, args.workers, say=_progress) as client:
         rows, md = run_codesign(args.baseline, args.proposed, args.hardware, args.out, algorithm=args.algorithm,
                                 max_eval=args.max_eval, write_models=not args.dry_run, progress=_progress,
-                                client=client)
+                                client=client, search=_search_options(args))
     _progress(f"[codesign] wrote {args.out}/table2.md and table2.json"
               + ("" if args.dry_run else f"; updated {args.baseline} and {args.proposed}")
               + f" ({rows['wall_time_s']:.0f} s)")
@@ -547,6 +556,14 @@ def build_parser():
                    help="NLopt algorithm: LN_COBYLA (paper, derivative-free; default) or LD_SLSQP "
                         "(analytic eigenvalue sensitivities)")
     c.add_argument("--max-eval", type=int, default=300, help="NLopt evaluation limit per design (default 300)")
+    c.add_argument("--start-radius", type=float, metavar="FRACTION",
+                   help="half-width of the first search box around each file's geometry, as a fraction of "
+                        "each parameter's range (default 0.05: a start at or near an optimum is "
+                        "recognized in a few dozen FE solves; a solution on the box's face continues over the "
+                        "whole range); 0.5 or more searches the whole range at once")
+    c.add_argument("--cold-solves", action="store_true",
+                   help="a cold FE modal solve per evaluation instead of the warm-started reanalysis "
+                        "(same optimum; for comparison)")
     c.add_argument("--out", default="out", help="directory for table2.md / table2.json (default out)")
     c.add_argument("--dry-run", action="store_true", help="do not rewrite the model files")
     _cluster_options(c)

@@ -14,8 +14,8 @@ By default (`structure="blocks"`) the Diagram is made of named systems a user ca
 Every linear block is a Drake C++ primitive built from control.loops.LoopBlocks, the matrices the loop
 analysis uses. `structure="fused"` is the fast path: the whole loop as one system with one logger
 (nonlinear actuators: one Python block, systems.actuators.NonlinearLoop, FAST_BATCH periods per update;
-linear: a C++ ZeroOrderHold and a stateless AffineSystem); both structures give the same signals to
-round-off (tests/test_diagram.py).
+linear: a C++ ZeroOrderHold and a stateless SparseMatrixGain driven by one held track); both structures
+give the same signals to round-off (tests/test_diagram.py).
 `actuators="linear"` replaces the actuator systems (and the quantizing read-out) by C++ linear models.
 Ports are named: `diagram.GetSubsystemByName("pa12").GetOutputPort("currents")`.
 """

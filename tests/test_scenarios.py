@@ -183,3 +183,16 @@ def test_every_subcommand_has_help(capsys):
     assert {"modes", "loops", "codesign", "simulate", "playback", "sweep", "bench", "report"} <= set(subs)
     for name, sub in subs.items():
         assert len(sub.format_help()) > 200, name
+
+
+def test_codesign_start_radius_help_and_range(capsys):
+    """`codesign --start-radius` states the optimizer's default box and refuses a radius outside (0, 1]
+    with exit status 2 before any work."""
+    from stage_sim.cli import build_parser, main
+    from stage_sim.design.geometry_opt import START_RADIUS
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command").choices["codesign"]
+    assert f"default {START_RADIUS:g}:" in sub.format_help().replace("\n", " ")
+    for bad in ("0", "1.5"):
+        assert main(["codesign", "--dry-run", "--start-radius", bad]) == 2
+        assert "--start-radius" in capsys.readouterr().err

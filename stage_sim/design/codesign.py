@@ -25,7 +25,7 @@ def _optimize(args):
     """Worker: geometry optimization of one design file (runs in its own process)."""
     from .geometry_opt import optimize_geometry
 
-    path, algorithm, max_eval, verbose = args
+    path, algorithm, max_eval, verbose, search = args
     design = load_design(path)
     c = design.control
 
@@ -37,7 +37,7 @@ def _optimize(args):
                   file=sys.stderr, flush=True)
 
     r = optimize_geometry(design, c.controlled_modes, c.omega_low, c.omega_high, algorithm=algorithm,
-                          max_eval=max_eval, progress=progress)
+                          max_eval=max_eval, progress=progress, **search)
     return path, r
 
 
@@ -56,14 +56,16 @@ def evaluate_designs(designs, hardware, place_sensors=False, progress=print, eva
 
 
 def run_codesign(baseline_path, proposed_path, hardware_path, out_dir, algorithm="LN_COBYLA", max_eval=300,
-                 write_models=True, progress=print, client=None):
+                 write_models=True, progress=print, client=None, search=None):
     """The whole pipeline; returns the Table 2 rows and writes out_dir/table2.{md,json}. The two geometry
-    optimizations run on the Dask `client` (cluster.dask_client; None: one after the other here)."""
+    optimizations run on the Dask `client` (cluster.dask_client; None: one after the other here);
+    `search`: further optimize_geometry options (start_radius, reanalysis, xtol)."""
     t0 = time.perf_counter()
     hardware = load_hardware(hardware_path)
     paths = {"baseline": baseline_path, "proposed": proposed_path}
     progress(f"[codesign] geometry optimization (eq. 1, {algorithm}) of both designs in parallel ...")
-    results = dict(map_ordered(_optimize, [(p, algorithm, max_eval, True) for p in paths.values()], client,
+    jobs = [(p, algorithm, max_eval, True, search or {}) for p in paths.values()]
+    results = dict(map_ordered(_optimize, jobs, client,
                                say=progress, label="codesign"))
     designs, notes = {}, {}
     for name, path in paths.items():
