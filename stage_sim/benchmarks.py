@@ -220,8 +220,8 @@ def bench_codesign_pipeline(design_path, repeat=1):
     """`stage-sim codesign --dry-run` as a whole (geometry of both designs in parallel on a local Dask
     cluster of two workers, sensor placement, tuning, Table 2) from the committed designs of the given
     design's layout family, in the same run: the defaults against the former behaviour (the whole range
-    at once, a cold FE solve per evaluation, xtol 1e-4). Each run starts from an empty cache of its own
-    (FE modes and force map computed as on a first run)."""
+    at once, a cold FE solve per evaluation: `--start-radius 1 --cold-solves`). Each run starts from an
+    empty cache of its own (FE modes and force map computed as on a first run)."""
     import tempfile
 
     from .cluster import dask_client
@@ -232,7 +232,7 @@ def bench_codesign_pipeline(design_path, repeat=1):
 
     design = load_design(design_path)
     files = [model_path(f) for f in FAMILIES[design.layout.family][:2]]
-    variants = {"default": None, "former": {"start_radius": 1.0, "reanalysis": False, "xtol": 1e-4}}
+    variants = {"default": None, "former": {"start_radius": 1.0, "reanalysis": False}}
     out = {"case": "codesign_pipeline", "baseline": str(files[0]), "proposed": str(files[1])}
     before = cache_dir()
     try:

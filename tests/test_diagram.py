@@ -134,6 +134,24 @@ def test_excursion_between_checks_is_found_in_the_log(proposed_design, hardware,
         run(proposed_design, hardware, sc, proposed_blocks)
 
 
+def test_held_track_source_gives_each_sample_at_its_time():
+    """The fast linear path's drive: at every sample time, also off by round-off either way, the source
+    outputs exactly that sample (not an interpolation); before the first and after the last it holds them."""
+    from pydrake.systems.framework import DiagramBuilder
+
+    from stage_sim.systems.loop import held_track_source
+
+    dt = 1e-4
+    times = np.arange(7) * dt
+    values = np.random.default_rng(1).standard_normal((7, 3))
+    src = held_track_source(times, values, DiagramBuilder(), "drive")
+    context = src.CreateDefaultContext()
+    for t, v in [(t + e, v) for t, v in zip(times, values) for e in (-1e-12, 0.0, 1e-12)] + \
+            [(-dt, values[0]), (1.0, values[-1])]:
+        context.SetTime(t)
+        np.testing.assert_array_equal(src.get_output_port(0).Eval(context), v)
+
+
 def test_structured_diagram_has_the_named_blocks_of_fig3(proposed_design, hardware, proposed_blocks):
     """Every block of Fig. 3 is a named subsystem with named ports; the Graphviz picture renders."""
     from stage_sim.diagram import build_closed_loop, diagram_svg
