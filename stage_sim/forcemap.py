@@ -56,6 +56,8 @@ END_ORDER = (3, 8)  # end turns: Gauss-Legendre nodes across the radius and over
 DEPTH_STEP = 0.25e-3  # largest depth-lattice step of the legs (m)
 END_DEPTH_FACTOR = 4  # the end turns' depth lattice is this many times coarser
 CHUNK = 1 << 16  # rows per magpylib call: bounds its ~40 temporaries of that length (memory)
+FASTMATH = {"reassoc", "contract"}  # numba kernels: LLVM may reorder sums and fuse multiply-adds (SIMD);
+# NaN and inf checks kept
 
 
 @dataclass(frozen=True)
@@ -474,10 +476,12 @@ def _weights(f):
             (-3.0 * f * f * f + 3.0 * f * f + 3.0 * f + 1.0) / 6.0, f * f * f / 6.0)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FASTMATH)
 def evaluate_into(coefficients, grid, u, v, gap, out):
     """Write the map at (u, v, gap) (m) into out (18,) ([Fu, Fv, Fz, Tu, Tv, Tz] per phase A, B, C; N/A,
-    N m/A); returns False, and writes NaN, if the point is off the grid (ForceTable fields as arguments)."""
+    N m/A); returns False, and writes NaN, if the point is off the grid (ForceTable fields as arguments).
+    Summed in a local accumulator, so that LLVM vectorizes over the 18 values (out might alias the
+    coefficients)."""
     i, fu, oku = _cell(u, grid[0, 0], grid[1, 0], grid[2, 0])
     j, fv, okv = _cell(v, grid[0, 1], grid[1, 1], grid[2, 1])
     k, fg, okg = _cell(gap, grid[0, 2], grid[1, 2], grid[2, 2])
@@ -485,14 +489,16 @@ def evaluate_into(coefficients, grid, u, v, gap, out):
         out[:] = np.nan
         return False
     wu, wv, wg = _weights(fu), _weights(fv), _weights(fg)
-    out[:] = 0.0
+    acc = np.zeros(18)
     for a in range(4):
         for b in range(4):
             wab = wu[a] * wv[b]
             for d in range(4):
                 w = wab * wg[d]
+                c = coefficients[i + a, j + b, k + d]
                 for n in range(18):
-                    out[n] += w * coefficients[i + a, j + b, k + d, n]
+                    acc[n] += w * c[n]
+    out[:] = acc
     return True
 
 

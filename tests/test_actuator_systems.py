@@ -204,7 +204,7 @@ def test_compiled_chain_kernel_equals_numpy_step(proposed_design, hardware, law)
     in the linear regime and with saturated phases, to 1e-9; off the force map it names the array and
     the chain stops the run."""
     from stage_sim.actuation import OutsideForceMap
-    from stage_sim.systems.kernels import chain_step
+    from stage_sim.systems.kernels import chain_step, chain_work
 
     model = ActuatorModel(proposed_design, hardware, law=law)
     args = model.kernel_args()
@@ -214,7 +214,8 @@ def test_compiled_chain_kernel_equals_numpy_step(proposed_design, hardware, law)
         motion = motion_sample(rng)
         amp = np.concatenate((rng.normal(0, 1, 12), rng.normal(0, 1e-4, 12)))
         out = (np.empty(24), np.empty(60), np.empty(24))
-        assert chain_step(force, motion, amp, *out, *args) == -1
+        work = np.full(chain_work(model.n_arrays), np.nan)  # scratch: its former contents must not matter
+        assert chain_step(force, motion, amp, *out, work, *args) == -1
         w, avg, v, sat, cur, integ = model.step(force, motion, amp[:12], amp[12:])
         np.testing.assert_allclose(out[0], w, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(out[1], np.concatenate((w, avg, v, sat)), rtol=1e-9, atol=1e-9)
@@ -222,7 +223,8 @@ def test_compiled_chain_kernel_equals_numpy_step(proposed_design, hardware, law)
         assert sat.any() == (scale > 10)
     motion = np.zeros(24)
     motion[4] = 0.02  # array 2 (thrust along y) 20 mm along y: off the +-15 mm map
-    assert chain_step(np.ones(8), motion, np.zeros(24), *(np.empty(24), np.empty(60), np.empty(24)), *args) == 1
+    assert chain_step(np.ones(8), motion, np.zeros(24), *(np.empty(24), np.empty(60), np.empty(24)), work,
+                      *args) == 1
     chain = ActuatorChain(proposed_design, hardware)
     context = chain.CreateDefaultContext()
     chain.GetInputPort("force_command").FixValue(context, np.ones(8))

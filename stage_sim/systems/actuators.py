@@ -24,7 +24,7 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 from ..actuation import Actuators, OutsideForceMap
 from ..amplifier import amplifier_step, current_loop
 from ..instruments import telemetry_names
-from .kernels import chain_step, loop_steps, readout
+from .kernels import chain_step, chain_work, loop_steps, readout
 
 
 class ActuatorModel:
@@ -155,8 +155,9 @@ class HalbachActuators(LeafSystem):
 
 
 class _ChainStep:
-    """kernels.chain_step with its constants and output buffers: (wrench, telemetry, amplifier state) of
-    one period; an array off the force map raises OutsideForceMap naming it and the time."""
+    """kernels.chain_step with its constants, output buffers (wrench, telemetry, amplifier state) of
+    one period and scratch buffer; an array off the force map raises OutsideForceMap naming it and the
+    time."""
 
     def __init__(self, model, telemetry=None):
         """telemetry: optional buffer (view) the step writes its telemetry into."""
@@ -164,9 +165,10 @@ class _ChainStep:
         self.args = model.kernel_args()
         tel = np.empty(model.n_wrench + 3 * model.n_phases) if telemetry is None else telemetry
         self.out = (np.empty(model.n_wrench), tel, np.empty(2 * model.n_phases))
+        self._work = np.empty(chain_work(model.n_arrays))
 
     def __call__(self, force, motion, amp, t):
-        off = chain_step(force, motion, amp, *self.out, *self.args)
+        off = chain_step(force, motion, amp, *self.out, self._work, *self.args)
         if off >= 0:
             act = self.model.actuators
             u, v, gap, _ = act.array_coordinates(motion)

@@ -17,28 +17,33 @@ import math
 import numpy as np
 from numba import njit
 
+from ..forcemap import FASTMATH as FAST
 from ..forcemap import evaluate_into, min_norm_currents
 
-FAST = {"reassoc", "contract"}  # LLVM may reorder sums and fuse multiply-adds (SIMD); NaN and inf checks kept
+
+@njit(cache=True)
+def chain_work(n_arrays):
+    """Length of chain_step's scratch buffer `work` for n_arrays arrays."""
+    return 33 * n_arrays + 18
 
 
 @njit(cache=True, fastmath=FAST)
-def chain_step(force, motion, amp, out_wrench, out_telemetry, out_amp,
+def chain_step(force, motion, amp, out_wrench, out_telemetry, out_amp, work,
                coefficients, grid, frames, map_law, park, wavenumber, gap0,
                full, probe, step, decay, kp, ki, resistance, lim_i, lim_v, substeps):
     """One controller period for the A arrays (A = frames.shape[0]); writes the wrench (6A, stage axes),
     the telemetry (wrench 6A, period-average currents 3A, end-of-period voltages 3A, saturation flags 3A)
     and the amplifier state (currents 3A, integrals 3A); returns -1, or the index of the first array off
-    the force map (then nothing is written). Motion: displacements 3A then velocities 3A (stage axes)."""
+    the force map (then nothing is written). Motion: displacements 3A then velocities 3A (stage axes).
+    work: scratch (chain_work(A),), overwritten (no allocation per period)."""
     na = frames.shape[0]
     nph = 3 * na
     c_off, v_tel, s_tel = 6 * na, 6 * na + nph, 6 * na + 2 * nph
-    phi = np.empty((na, 18))
-    command = np.empty(nph)
-    emf = np.empty(nph)
-    local = np.empty(3)
-    rate = np.empty(3)
-    g1 = np.empty(6)
+    phi = work[:18 * na].reshape((na, 18))
+    command, emf = work[18 * na:21 * na], work[21 * na:24 * na]
+    r, clamped, average = work[24 * na:27 * na], work[27 * na:30 * na], work[30 * na:33 * na]
+    local, rate = work[33 * na:33 * na + 3], work[33 * na + 3:33 * na + 6]
+    g1, wrench = work[33 * na + 6:33 * na + 12], work[33 * na + 12:33 * na + 18]
     for a in range(na):
         for i in range(3):
             local[i] = 0.0
@@ -63,18 +68,14 @@ def chain_step(force, motion, amp, out_wrench, out_telemetry, out_amp,
     # amplifier_step: probe the voltage and current on the sub-step grid of the linear loop
     n = substeps + 1
     linear = True
-    r = np.empty(nph)
-    clamped = np.zeros(nph)
     for p in range(nph):
         r[p] = min(max(command[p], -lim_i), lim_i)
-        if r[p] != command[p]:
-            clamped[p] = 1.0
+        clamped[p] = 1.0 if r[p] != command[p] else 0.0
         z0, z1, z2, z3 = amp[p], amp[nph + p], r[p], emf[p]
         for j in range(2 * n):
             v = z0 * probe[0, j] + z1 * probe[1, j] + z2 * probe[2, j] + z3 * probe[3, j]
             if (j < n and abs(v) > lim_v) or (j >= n and abs(v) > lim_i):
                 linear = False
-    average = np.empty(nph)
     if linear:
         for p in range(nph):
             z0, z1, z2, z3 = amp[p], amp[nph + p], r[p], emf[p]
@@ -104,8 +105,7 @@ def chain_step(force, motion, amp, out_wrench, out_telemetry, out_amp,
             out_telemetry[v_tel + p] = min(max(kp * (r[p] - i) + ki * xi, -lim_v), lim_v)
             average[p] = (total - 0.5 * i) / substeps
             out_telemetry[s_tel + p] = 1.0 if sat else 0.0
-    wrench = np.empty(6)  # array frame
-    for a in range(na):
+    for a in range(na):  # wrench: array frame
         for c in range(6):
             wrench[c] = 0.0
             for p in range(3):
@@ -157,9 +157,11 @@ def loop_steps(x, out, rows, k, n_steps, every, noise, reference, feedforward, d
     skip = npl + nk + 2 * 3 * frames.shape[0]  # x_p | x_c, amplifiers | m, W, ...
     width = npl + x.shape[0] - skip
     now, nxt = x.copy(), np.empty_like(x)
+    ns, nc, na = C_s.shape[0], reference.shape[1], frames.shape[0]
+    work = np.empty(2 * ns + 2 * nc + Cu.shape[0] + Ca_ptr.shape[0] - 1 + Bw.shape[1] + chain_work(na))
     r = 0
     for i in range(n_steps):
-        off = loop_step(now, nxt, k + i, noise, reference, feedforward, disturbance,
+        off = loop_step(now, nxt, k + i, work, noise, reference, feedforward, disturbance,
                         Ad_ptr, Ad_idx, Ad_val, Bw, gd, C_s, Ca_ptr, Ca_idx, Ca_val, Ac, Bs, Cu, Ds,
                         sigma, low, high, resolution, coefficients, grid, frames, map_law, park, wavenumber,
                         gap0, full, probe, step, decay, kp, ki, resistance, lim_i, lim_v, substeps)
@@ -176,7 +178,7 @@ def loop_steps(x, out, rows, k, n_steps, every, noise, reference, feedforward, d
 
 
 @njit(cache=True, fastmath=FAST)
-def loop_step(x, out, k, noise, reference, feedforward, disturbance,
+def loop_step(x, out, k, work, noise, reference, feedforward, disturbance,
               Ad_ptr, Ad_idx, Ad_val, Bw, gd, C_s, Ca_ptr, Ca_idx, Ca_val, Ac, Bs, Cu, Ds,
               sigma, low, high, resolution,
               coefficients, grid, frames, map_law, park, wavenumber, gap0,
@@ -189,7 +191,8 @@ def loop_step(x, out, k, noise, reference, feedforward, disturbance,
       x_p' = Ad x_p + Bw (W + d_k) + gd;  m' = read(C_s x_p' + sigma w_{k+1}) (`readout`)
       W', telemetry, amplifiers' = chain_step(u, C_arr x_p, amplifiers)
     Ad and C_arr (sparse: modal 2 x 2 blocks, mode shapes at the arrays) in CSR form. Returns -1, or the
-    index of the first array off the force map (out is then incomplete)."""
+    index of the first array off the force map (out is then incomplete). work: scratch, overwritten
+    (loop_steps sizes it)."""
     npl, nk, ns = Bw.shape[0], Ac.shape[0], C_s.shape[0]
     nw, nph = Bw.shape[1], 3 * frames.shape[0]
     last = noise.shape[0] - 1
@@ -197,13 +200,16 @@ def loop_step(x, out, k, noise, reference, feedforward, disturbance,
     o_amp = npl + nk
     o_m = o_amp + 2 * nph
     o_w = o_m + ns
-    nc = reference.shape[1]
-    s = np.empty(ns + 2 * nc)
+    nc, nf, nmot = reference.shape[1], Cu.shape[0], Ca_ptr.shape[0] - 1
+    o = ns + 2 * nc
+    s, force = work[:o], work[o:o + nf]
+    o += nf
+    motion, wrench, y = work[o:o + nmot], work[o + nmot:o + nmot + nw], work[o + nmot + nw:o + nmot + nw + ns]
+    o += nmot + nw + ns
     s[:ns] = x[o_m:o_w]
     s[ns:ns + nc] = reference[kk]
     s[ns + nc:] = feedforward[kk]
-    force = np.empty(Cu.shape[0])
-    for r in range(Cu.shape[0]):
+    for r in range(nf):
         acc = 0.0
         for j in range(nk):
             acc += Cu[r, j] * x[npl + j]
@@ -217,9 +223,7 @@ def loop_step(x, out, k, noise, reference, feedforward, disturbance,
         for j in range(s.shape[0]):
             acc += Bs[r, j] * s[j]
         out[npl + r] = acc
-    motion = np.empty(Ca_ptr.shape[0] - 1)
     _sparse_times(Ca_ptr, Ca_idx, Ca_val, x, motion, False)
-    wrench = np.empty(nw)
     for j in range(nw):
         wrench[j] = x[o_w + j] + disturbance[kk, j]
     for r in range(npl):
@@ -228,13 +232,12 @@ def loop_step(x, out, k, noise, reference, feedforward, disturbance,
             acc += Bw[r, j] * wrench[j]
         out[r] = acc
     _sparse_times(Ad_ptr, Ad_idx, Ad_val, x, out, True)
-    y = np.empty(ns)
     for r in range(ns):
         acc = 0.0
         for j in range(npl):
             acc += C_s[r, j] * out[j]
         y[r] = acc
     readout(y, noise[k1], sigma, low, high, resolution, out[o_m:o_w])
-    return chain_step(force, motion, x[o_amp:o_m], wrench, out[o_w:], out[o_amp:o_m],
+    return chain_step(force, motion, x[o_amp:o_m], wrench, out[o_w:], out[o_amp:o_m], work[o:],
                       coefficients, grid, frames, map_law, park, wavenumber, gap0,
                       full, probe, step, decay, kp, ki, resistance, lim_i, lim_v, substeps)
