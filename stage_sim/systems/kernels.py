@@ -23,8 +23,10 @@ from ..forcemap import evaluate_into, min_norm_currents
 
 @njit(cache=True)
 def chain_work(n_arrays):
-    """Length of chain_step's scratch buffer `work` for n_arrays arrays."""
-    return 33 * n_arrays + 18
+    """Length of chain_step's scratch buffer `work` for n_arrays arrays: the map values (A, 18), five
+    per-phase vectors (3A each: command, back-EMF, limited command, clamp flags, average current), the
+    local displacement and rate (3 each), the Park row pair and the array-frame wrench (6 each)."""
+    return 18 * n_arrays + 5 * 3 * n_arrays + 3 + 3 + 6 + 6
 
 
 @njit(cache=True, fastmath=FAST)
@@ -39,11 +41,14 @@ def chain_step(force, motion, amp, out_wrench, out_telemetry, out_amp, work,
     na = frames.shape[0]
     nph = 3 * na
     c_off, v_tel, s_tel = 6 * na, 6 * na + nph, 6 * na + 2 * nph
-    phi = work[:18 * na].reshape((na, 18))
-    command, emf = work[18 * na:21 * na], work[21 * na:24 * na]
-    r, clamped, average = work[24 * na:27 * na], work[27 * na:30 * na], work[30 * na:33 * na]
-    local, rate = work[33 * na:33 * na + 3], work[33 * na + 3:33 * na + 6]
-    g1, wrench = work[33 * na + 6:33 * na + 12], work[33 * na + 12:33 * na + 18]
+    phi = work[:18 * na].reshape((na, 18))  # the scratch layout of chain_work, in order
+    o = 18 * na
+    command, emf, r = work[o:o + nph], work[o + nph:o + 2 * nph], work[o + 2 * nph:o + 3 * nph]
+    clamped, average = work[o + 3 * nph:o + 4 * nph], work[o + 4 * nph:o + 5 * nph]
+    o += 5 * nph
+    local, rate = work[o:o + 3], work[o + 3:o + 6]
+    o += 6
+    g1, wrench = work[o:o + 6], work[o + 6:o + 2 * 6]
     for a in range(na):
         for i in range(3):
             local[i] = 0.0
