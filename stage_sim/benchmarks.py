@@ -221,9 +221,11 @@ def bench_codesign_pipeline(design_path, repeat=1):
     cluster of two workers, sensor placement, tuning, Table 2) from the committed designs of the given
     design's layout family, in the same run: the defaults against the former behaviour (the whole range
     at once, a cold FE solve per evaluation: `--start-radius 1 --cold-solves`). Each run starts from an
-    empty cache of its own (FE modes and force map computed as on a first run)."""
+    empty cache of its own, on disk and in memory (FE modes and force map computed as on a first run);
+    one run each (`repeat` is not used: minutes per run)."""
     import tempfile
 
+    from .actuation import _cached_map
     from .cluster import dask_client
     from .config import load_design
     from .design.codesign import run_codesign
@@ -239,6 +241,7 @@ def bench_codesign_pipeline(design_path, repeat=1):
         for name, search in variants.items():
             with tempfile.TemporaryDirectory() as tmp, dask_client(workers=2, say=lambda m: None) as client:
                 set_cache_dir(tmp)
+                _cached_map.cache_clear()  # the force maps kept in memory too
                 rows, _ = run_codesign(files[0], files[1], model_path("hardware.toml"), tmp, write_models=False, progress=lambda m: None,
                                        client=client, search=search)
             out[name] = {"wall_time_s": rows["wall_time_s"]} | {

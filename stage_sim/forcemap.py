@@ -479,9 +479,7 @@ def _weights(f):
 @njit(cache=True, fastmath=FASTMATH)
 def evaluate_into(coefficients, grid, u, v, gap, out):
     """Write the map at (u, v, gap) (m) into out (18,) ([Fu, Fv, Fz, Tu, Tv, Tz] per phase A, B, C; N/A,
-    N m/A); returns False, and writes NaN, if the point is off the grid (ForceTable fields as arguments).
-    Summed in a local accumulator, so that LLVM vectorizes over the 18 values (out might alias the
-    coefficients)."""
+    N m/A); returns False, and writes NaN, if the point is off the grid (ForceTable fields as arguments)."""
     i, fu, oku = _cell(u, grid[0, 0], grid[1, 0], grid[2, 0])
     j, fv, okv = _cell(v, grid[0, 1], grid[1, 1], grid[2, 1])
     k, fg, okg = _cell(gap, grid[0, 2], grid[1, 2], grid[2, 2])
@@ -489,7 +487,7 @@ def evaluate_into(coefficients, grid, u, v, gap, out):
         out[:] = np.nan
         return False
     wu, wv, wg = _weights(fu), _weights(fv), _weights(fg)
-    acc = np.zeros(18)
+    out[:] = 0.0
     for a in range(4):
         for b in range(4):
             wab = wu[a] * wv[b]
@@ -497,8 +495,7 @@ def evaluate_into(coefficients, grid, u, v, gap, out):
                 w = wab * wg[d]
                 c = coefficients[i + a, j + b, k + d]
                 for n in range(18):
-                    acc[n] += w * c[n]
-    out[:] = acc
+                    out[n] += w * c[n]
     return True
 
 

@@ -295,7 +295,7 @@ def run(design, hardware, scenario: Scenario, blocks, progress=None) -> Simulati
     while t < end - 1e-12:  # no per-step monitor: it would be a second Python callback
         t = min(t + period, end)
         sim.AdvanceTo(t)
-        k = min(int(round(t / blocks.dt)) // step * step, len(profile.position) - 1)
+        k = min(-(-int(round(t / blocks.dt)) // step) * step, len(profile.position) - 1)  # the state's sample
         eta = plant_state.value()[:ne]
         bad = _divergence(eta[None], profile.position[k:k + 1, :6], blocks)
         norm = float(np.linalg.norm(eta))

@@ -147,13 +147,15 @@ def test_unstable_run_stops_with_channel_and_time(tmp_path, proposed_design, pro
     from stage_sim.control.loops import loop_blocks
     from stage_sim.diagram import Scenario
     from stage_sim.errors import SimulationError
-    from stage_sim.simulate import run
+    from stage_sim.simulate import _stable_lti, run
 
     hw = load_hardware()
     b = loop_blocks(proposed_design, hw, proposed_modes)
     pids = list(b.controllers)
     pids[2] = dataclasses.replace(pids[2], kp=30 * pids[2].kp)
     bad = loop_blocks(proposed_design, hw, proposed_modes, controllers=pids)
+    assert _stable_lti({"linear": True}, b) and not _stable_lti({"linear": True}, bad)  # the check period's choice
+    assert not _stable_lti({"linear": False}, b)  # nonlinear actuators: never taken as LTI
     with pytest.raises(SimulationError, match=r"unstable at t = 0\.\d+ s: 'z' is .* m from its setpoint \(limit 0\.005 m\)"):
         run(proposed_design, hw, Scenario("hold", 0.2, actuators="linear", initial_offset=(0, 0, 1e-7)), bad)
 
@@ -192,7 +194,7 @@ def test_codesign_start_radius_help_and_range(capsys):
     from stage_sim.design.geometry_opt import START_RADIUS
 
     sub = next(a for a in build_parser()._actions if a.dest == "command").choices["codesign"]
-    assert f"default {START_RADIUS:g}:" in sub.format_help().replace("\n", " ")
+    assert f"default {START_RADIUS:g}:" in " ".join(sub.format_help().split())
     for bad in ("0", "1.5"):
         assert main(["codesign", "--dry-run", "--start-radius", bad]) == 2
         assert "--start-radius" in capsys.readouterr().err

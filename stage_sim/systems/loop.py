@@ -199,7 +199,7 @@ def closed_loop(blocks, noise_rms, times, tracks, parent) -> Group:
     hold = g.add(ZeroOrderHold(blocks.dt, n), "state")
     mux = g.add(Multiplexer([n, drive.shape[1]]), "inputs")
     update = g.add(SparseMatrixGain(sps.csc_matrix(np.hstack([A] + columns))), "update")
-    source = held_track_source(times, drive, g.builder, "loop.drive")
+    source = g.systems["drive"] = held_track_source(times, drive, g.builder, "loop.drive")
     g.builder.Connect(hold.get_output_port(0), mux.get_input_port(0))
     g.builder.Connect(source.get_output_port(0), mux.get_input_port(1))
     g.builder.Connect(mux.get_output_port(0), update.get_input_port(0))
