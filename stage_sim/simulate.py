@@ -187,14 +187,16 @@ def _initialize(context, info, scenario):
     acts["pa12"].set_steady_state(acts["pa12"].GetMyMutableContextFromRoot(context), forces, motion)
 
 
-def _divergence(eta, reference, blocks):
-    """The first row beyond DIVERGENCE_LIMITS among modal-coordinate rows eta (T, n_eta) against the rigid
-    references (T, 6): (row, channel, value, limit, unit), the channel the first of the translations,
-    rotations, then the largest flexible deflection at a sensor; None if every row is inside (a
-    non-finite value is outside)."""
+def _divergence(eta, setpoint, blocks):
+    """The first row beyond DIVERGENCE_LIMITS among modal-coordinate rows eta (T, n_eta) against the
+    setpoint rows (T, n_c; the rigid channels among the first six, zero for any not controlled): (row,
+    channel, value, limit, unit), the channel the first of the translations, rotations, then the largest
+    flexible deflection at a sensor; None if every row is inside (a non-finite value is outside)."""
     cp = blocks.plant.plant
     lim = DIVERGENCE_LIMITS
     limits = np.repeat([lim["translation"], lim["rotation"]], 3)
+    reference = np.zeros((len(eta), 6))
+    reference[:, :min(6, setpoint.shape[1])] = setpoint[:, :6]
     err = np.abs(eta[:, :6] - reference)
     deflection = np.abs(eta[:, 6:] @ cp.S_eta[:, 6:].T)
     rigid_out, flexible_out = ~(err <= limits), ~(deflection <= lim["deflection"])
@@ -297,7 +299,7 @@ def run(design, hardware, scenario: Scenario, blocks, progress=None) -> Simulati
         sim.AdvanceTo(t)
         k = min(-(-int(round(t / blocks.dt)) // step) * step, len(profile.position) - 1)  # the state's sample
         eta = plant_state.value()[:ne]
-        bad = _divergence(eta[None], profile.position[k:k + 1, :6], blocks)
+        bad = _divergence(eta[None], profile.position[k:k + 1], blocks)
         norm = float(np.linalg.norm(eta))
         if bad is None and not norm < BLOW_UP:  # also for NaN
             bad = (0, "modal coordinates (norm)", norm, BLOW_UP, "(m, rad or modal)")
@@ -313,7 +315,7 @@ def run(design, hardware, scenario: Scenario, blocks, progress=None) -> Simulati
     raw, times = _unpack(raw, info, scenario.duration)
     groups = _groups(raw, info)
     k = np.minimum(np.rint(times / blocks.dt).astype(int), len(profile.position) - 1)
-    bad = _divergence(groups["modal_coordinates"].data[:, :ne], profile.position[k, :6], blocks)
+    bad = _divergence(groups["modal_coordinates"].data[:, :ne], profile.position[k], blocks)
     if bad is not None:  # between the checks during the run
         raise _unstable(scenario, design, times[bad[0]], bad)
     collisions, travel = envelope(design, hardware, times, groups["array_motion"].data)

@@ -129,6 +129,13 @@ def chain_step(force, motion, amp, out_wrench, out_telemetry, out_amp, work,
     return -1
 
 
+@njit(cache=True)
+def loop_work(ns, nc, nf, n_motion, nw, n_arrays):
+    """Length of loop_step's scratch buffer: its controller input s (ns + 2 nc), force command (nf), array
+    motion (n_motion), wrench (nw) and readings (ns), in that order, then chain_step's (chain_work)."""
+    return ns + 2 * nc + nf + n_motion + nw + ns + chain_work(n_arrays)
+
+
 @njit(cache=True, fastmath=FAST)
 def readout(y, w, sigma, low, high, resolution, out):
     """sensors.SensorModel.read(y + sigma w): clip to the measuring range, quantize to the resolution."""
@@ -162,8 +169,8 @@ def loop_steps(x, out, rows, k, n_steps, every, noise, reference, feedforward, d
     skip = npl + nk + 2 * 3 * frames.shape[0]  # x_p | x_c, amplifiers | m, W, ...
     width = npl + x.shape[0] - skip
     now, nxt = x.copy(), np.empty_like(x)
-    ns, nc, na = C_s.shape[0], reference.shape[1], frames.shape[0]
-    work = np.empty(2 * ns + 2 * nc + Cu.shape[0] + Ca_ptr.shape[0] - 1 + Bw.shape[1] + chain_work(na))
+    work = np.empty(loop_work(C_s.shape[0], reference.shape[1], Cu.shape[0], Ca_ptr.shape[0] - 1, Bw.shape[1],
+                              frames.shape[0]))
     r = 0
     for i in range(n_steps):
         off = loop_step(now, nxt, k + i, work, noise, reference, feedforward, disturbance,
@@ -196,8 +203,8 @@ def loop_step(x, out, k, work, noise, reference, feedforward, disturbance,
       x_p' = Ad x_p + Bw (W + d_k) + gd;  m' = read(C_s x_p' + sigma w_{k+1}) (`readout`)
       W', telemetry, amplifiers' = chain_step(u, C_arr x_p, amplifiers)
     Ad and C_arr (sparse: modal 2 x 2 blocks, mode shapes at the arrays) in CSR form. Returns -1, or the
-    index of the first array off the force map (out is then incomplete). work: scratch, overwritten
-    (loop_steps sizes it)."""
+    index of the first array off the force map (out is then incomplete). work: scratch (loop_work),
+    overwritten."""
     npl, nk, ns = Bw.shape[0], Ac.shape[0], C_s.shape[0]
     nw, nph = Bw.shape[1], 3 * frames.shape[0]
     last = noise.shape[0] - 1

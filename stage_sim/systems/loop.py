@@ -185,12 +185,12 @@ def closed_loop(blocks, noise_rms, times, tracks, parent) -> Group:
     import scipy.sparse as sps
 
     A, B, C, D, f0 = blocks.closed_loop_system(noise_rms)
-    ns, nc = blocks.n_s, blocks.n_c
+    ns, nc, disturbance = blocks.n_s, blocks.n_c, tracks.get("disturbance")
     error = tracks["reference"] - tracks["noise"] @ (blocks.T_y @ np.diag(noise_rms)).T
     drive = [error, tracks["feedforward"]]
     columns = [B[:, ns:ns + nc], B[:, ns + nc:ns + 2 * nc]]
-    if tracks.get("disturbance") is not None:
-        drive.append(tracks["disturbance"])
+    if disturbance is not None:
+        drive.append(disturbance)
         columns.append(B[:, ns + 2 * nc:])
     drive.append(np.ones((len(times), 1)))
     columns.append(f0[:, None])
@@ -205,7 +205,7 @@ def closed_loop(blocks, noise_rms, times, tracks, parent) -> Group:
     g.builder.Connect(mux.get_output_port(0), update.get_input_port(0))
     g.builder.Connect(update.get_output_port(0), hold.get_input_port(0))
     g.outputs["state"] = hold.get_output_port(0)
-    g.log_map = (C, D if tracks.get("disturbance") is not None else D[:, :ns + 2 * nc])
+    g.log_map = (C, D if disturbance is not None else D[:, :ns + 2 * nc])
     return g.finish()
 
 
